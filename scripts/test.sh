@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Runs every test of the project: Python (models/), Rust (server/), end to end (tests/).
+# Installs what it needs first (Python packages from PyPI, Rust crates from crates.io).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+
+echo "== setup: Python environment of models/"
+bash scripts/python-env.sh
+export ORT_DYLIB_PATH="$(ls "$root"/models/.venv/lib/python3*/site-packages/onnxruntime/capi/libonnxruntime.so.* | head -n 1)"
+echo "ORT_DYLIB_PATH=$ORT_DYLIB_PATH"
+
+echo "== models/: pytest"
+(cd models && .venv/bin/python -m pytest -q)
+
+echo "== server/: format, lints, tests"
+cargo fmt --all --check
+cargo clippy --workspace --all-targets --locked -- -D warnings
+cargo test --workspace --locked
