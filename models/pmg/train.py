@@ -1,0 +1,598 @@
+"""PMG training (paper Algorithm 1, with the official code's choices; docs/training.md).
+
+    pmg-train --config models/configs/small.toml --data DATA_DIR --out RUN_DIR [--steps N]
+              [--device cpu|cuda] [--resume] [--batch-size N] [--quiet]
+    torchrun --nproc_per_node 2 -m pmg.train --config ... (DDP)
+
+Per sample of a batch: n_f ~ U{1..N_f} given frames at random positions (none with
+probability zeta), the stage partition, a stage k ~ U{1..n_stages}; the caption
+replaced by "" with probability eta; given frames masked to their 71 given dims;
+with probability tau (k > 1) the frames of stages 1..k-1 are replaced by the EMA
+model's x0 predictions from lightly noised inputs (pseudo-frame replacement); then the
+stage-k frames are noised at t ~ U{0..999} and the model regresses x0 (MSE on the
+stage-k frames only).
+
+RUN_DIR gets: checkpoint.pt (latest; the final one at the end), config.json, log.jsonl.
+checkpoint.pt = {"format": "pmg-checkpoint/1", "config": full config dict, "model",
+"ema" (state dicts), "optimizer", "scaler", "step", "epoch", "batch_in_epoch", "rng",
+"counters", "normalization": {"mean", "std"}, "provenance"}; load it with
+load_checkpoint(path) -> (config, model with the EMA weights).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import hashlib
+import json
+import math
+import os
+import random
+import subprocess
+import sys
+import time
+from contextlib import nullcontext
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.distributed as dist
+from torch.utils.data import DataLoader, Dataset, DistributedSampler
+
+from pmg.config import Config, load_config
+from pmg.diffusion import NUM_TRAIN_TIMESTEPS, q_sample, x0_loss
+from pmg.model import PMGModel, count_parameters, load_checkpoint  # noqa: F401 (re-exported)
+from pmg.partition import stages_torch
+from pmg.slots import build_cond, build_targets, cond_slots, gather_slots, scatter_slots
+
+CHECKPOINT = "checkpoint.pt"
+LOG = "log.jsonl"
+
+
+# ---------------------------------------------------------------------------------------------
+# data: a resumable order, and per-item seeds so a sample's random crop does not depend on
+# worker count or on where a run was resumed
+# ---------------------------------------------------------------------------------------------
+
+
+def _item_seed(seed: int, epoch: int, idx: int) -> int:
+    h = hashlib.blake2b(f"{seed}:{epoch}:{idx}".encode(), digest_size=8).digest()
+    return int.from_bytes(h, "little") & 0x7FFF_FFFF
+
+
+class SeededItems(Dataset):
+    """Wraps a dataset: item (idx, epoch) is drawn with python/numpy/torch global RNGs seeded
+    from (seed, epoch, idx); the caller's RNG states are restored afterwards."""
+
+    def __init__(self, ds, seed: int):
+        self.ds, self.seed = ds, int(seed)
+
+    def __len__(self):
+        return len(self.ds)
+
+    def __getitem__(self, key):
+        idx, epoch = key
+        s = _item_seed(self.seed, epoch, idx)
+        saved = random.getstate(), np.random.get_state(), torch.get_rng_state()
+        random.seed(s)
+        np.random.seed(s)
+        torch.default_generator.manual_seed(s)  # the CPU generator only: CUDA streams untouched
+        try:
+            return self.ds[idx]
+        finally:
+            random.setstate(saved[0])
+            np.random.set_state(saved[1])
+            torch.set_rng_state(saved[2])
+
+
+class ResumableSampler(DistributedSampler):
+    """DistributedSampler (shuffled by seed + epoch, sharded by rank) that yields
+    (index, epoch) and can skip the items of batches already trained on in this epoch."""
+
+    def __init__(self, dataset, num_replicas: int, rank: int, seed: int):
+        super().__init__(dataset, num_replicas=num_replicas, rank=rank, shuffle=True, seed=seed, drop_last=True)
+        self.skip = 0
+
+    def set_position(self, epoch: int, skip: int) -> None:
+        self.set_epoch(epoch)
+        self.skip = skip
+
+    def __iter__(self):
+        for i in list(super().__iter__())[self.skip :]:
+            yield (i, self.epoch)
+
+    def __len__(self):
+        return self.num_samples - self.skip
+
+
+# ---------------------------------------------------------------------------------------------
+# text features (frozen encoder): cached per caption
+# ---------------------------------------------------------------------------------------------
+
+
+class TextFeatures:
+    """Features of captions from a frozen encoder.
+
+    With the cache on, each caption is encoded once, alone (so its features do not depend on
+    which batch it first came in: resumed runs stay bit-exact), and kept on the CPU; a batch
+    is assembled by padding. Captions longer than the encoder's max_tokens lose words from
+    the end until they fit (counted in `truncated`; at inference long text is an error).
+    """
+
+    def __init__(self, encoder, device, cache: bool = True):
+        self.encoder, self.device, self.use_cache = encoder, device, cache
+        self.cache: dict[str, torch.Tensor] = {}
+        self.fitted: dict[str, str] = {}
+        self.truncated = 0
+
+    def _fit(self, text: str) -> str:
+        if text in self.fitted:
+            return self.fitted[text]
+        out = text
+        tok, m = self.encoder.tokenizer, self.encoder.max_tokens
+        if len(tok.encode(out).ids) > m:
+            words = out.split()
+            while words and len(tok.encode(" ".join(words)).ids) > m:
+                words.pop()
+            out = " ".join(words)
+            self.truncated += 1
+        self.fitted[text] = out
+        return out
+
+    def _encode(self, texts):
+        f, v = self.encoder.encode(texts)
+        return f.float(), v
+
+    def __call__(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
+        texts = [self._fit(t) for t in texts]
+        if not self.use_cache:
+            f, v = self._encode(texts)
+            return f.to(self.device), v.to(self.device)
+        for t in dict.fromkeys(texts):
+            if t not in self.cache:
+                f, v = self._encode([t])
+                self.cache[t] = f[0, : int(v[0].sum())].cpu()
+        rows = [self.cache[t] for t in texts]
+        L = max(r.shape[0] for r in rows)
+        feats = torch.zeros(len(rows), L, rows[0].shape[1])
+        valid = torch.zeros(len(rows), L, dtype=torch.bool)
+        for i, r in enumerate(rows):
+            feats[i, : r.shape[0]] = r
+            valid[i, : r.shape[0]] = True
+        return feats.to(self.device), valid.to(self.device)
+
+
+# ---------------------------------------------------------------------------------------------
+# EMA
+# ---------------------------------------------------------------------------------------------
+
+
+@torch.no_grad()
+def ema_update(ema: torch.nn.Module, model: torch.nn.Module, decay: float, copy_only: bool) -> None:
+    """w_ema <- decay w_ema + (1 - decay) w over the whole state dict (a copy if copy_only)."""
+    src = model.state_dict()
+    for k, e in ema.state_dict().items():
+        m = src[k]
+        if copy_only or not e.dtype.is_floating_point:
+            e.copy_(m)
+        else:
+            e.mul_(decay).add_(m.to(e.dtype), alpha=1.0 - decay)
+
+
+# ---------------------------------------------------------------------------------------------
+# one batch of Algorithm 1
+# ---------------------------------------------------------------------------------------------
+
+
+def given_dim_mask(device) -> torch.Tensor:
+    from pmg.motion import given_mask
+
+    return torch.as_tensor(given_mask(), device=device).float()
+
+
+def draw_given(lengths: torch.Tensor, T: int, max_given: int, zeta: float, g: torch.Generator) -> torch.Tensor:
+    """[B, T] bool: n_f ~ U{1..N_f} distinct random frames per row (0 with probability zeta)."""
+    B = lengths.shape[0]
+    n_f = torch.randint(1, max_given + 1, (B,), generator=g)
+    none = torch.rand(B, generator=g) < zeta
+    n_f = torch.where(none, torch.zeros_like(n_f), torch.minimum(n_f, lengths))
+    scores = torch.rand(B, T, generator=g)
+    scores = scores.masked_fill(torch.arange(T)[None, :] >= lengths[:, None], 2.0)
+    rank = scores.argsort(dim=1).argsort(dim=1)
+    return rank < n_f[:, None]
+
+
+class Trainer:
+    def __init__(self, cfg: Config, model: PMGModel, text: TextFeatures, device, rank: int = 0, world: int = 1):
+        self.cfg, self.t = cfg, cfg.train
+        self.device, self.rank, self.world = torch.device(device), rank, world
+        self.model = model.to(self.device)
+        self.ema = copy.deepcopy(model).eval().requires_grad_(False)
+        self.net = self.model
+        if world > 1:
+            from torch.nn.parallel import DistributedDataParallel as DDP
+
+            self.net = DDP(self.model, device_ids=[self.device.index] if self.device.type == "cuda" else None)
+        self.opt = torch.optim.AdamW(
+            self.model.parameters(), lr=self.t.lr, betas=tuple(self.t.betas), weight_decay=self.t.weight_decay
+        )
+        cuda = self.device.type == "cuda"
+        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.t.precision) if cuda else None
+        self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
+        self.text = text
+        self.gen = torch.Generator().manual_seed(self.t.seed * 1_000_003 + rank)
+        self.dim_mask = given_dim_mask(self.device)
+        self.step = 0
+        self.counters = {"pseudo_rows": 0, "pseudo_steps": 0, "ema_updates": 0, "ema_copies": 0, "no_given_rows": 0}
+
+    def autocast(self):
+        if self.amp_dtype is None:
+            return nullcontext()
+        return torch.autocast("cuda", dtype=self.amp_dtype)
+
+    def prepare(self, batch: dict) -> dict:
+        """Model inputs and targets for one batch (all random draws from self.gen, on the CPU)."""
+        t, g, dev = self.t, self.gen, self.device
+        motion = batch["motion"].float()
+        B, T, _ = motion.shape
+        lengths = torch.as_tensor(batch["length"], dtype=torch.int64).reshape(B)
+        texts = list(batch["text"])
+        drop = torch.rand(B, generator=g) < t.text_dropout
+        texts = ["" if d else s for d, s in zip(drop.tolist(), texts)]
+        given = draw_given(lengths, T, t.max_given, t.zeta, g)
+        stage = stages_torch(given, lengths, t.stages)
+        n_stages = stage.max(dim=1).values.clamp(min=1)
+        k = (torch.rand(B, generator=g) * n_stages).long().clamp(max=n_stages - 1) + 1
+        r_pseudo = torch.rand(B, generator=g)
+        pseudo = (r_pseudo < t.tau) & (k > 1) & (self.step >= t.pseudo_start)
+        t_step = torch.randint(0, NUM_TRAIN_TIMESTEPS, (B,), generator=g)
+
+        motion = motion.to(dev)
+        given_d, stage_d, k_d = given.to(dev), stage.to(dev), k.to(dev)
+        feats, tvalid = self.text(texts)
+        # the frames conditions are read from: given frames as the keyframe encoder
+        # makes them (pmg.data's "given": yaw/ric from the pose itself, contacts from
+        # heights, masked), earlier ones full
+        if "given" in batch:
+            given_values = batch["given"].float().to(dev)
+        else:
+            given_values = motion * self.dim_mask
+        frames = torch.where(given_d[..., None], given_values, motion)
+
+        n_pseudo = int(pseudo.sum())
+        if n_pseudo:
+            rows = pseudo.nonzero(as_tuple=True)[0].to(dev)
+            st = stage_d[rows]
+            earlier = (st > 0) & (st < k_d[rows, None])
+            tgt = gather_slots(motion[rows], earlier)
+            c = cond_slots(frames[rows], st == 0, torch.zeros_like(earlier))
+            te = torch.randint(0, t.pseudo_step_range, (n_pseudo,), generator=g)
+            noise = torch.randn(tgt.values.shape, generator=g).to(dev)
+            xt = q_sample(tgt.values, te.to(dev), noise)
+            with torch.no_grad(), self.autocast():
+                pred = self.ema(xt, tgt.pos, tgt.valid, te.to(dev), *c, feats[rows], tvalid[rows])
+            frames = frames.clone()
+            frames[rows] = scatter_slots(frames[rows], pred.float(), tgt.pos, tgt.valid)
+
+        cond = build_cond(frames, stage_d, k_d)
+        tgt = build_targets(motion, stage_d, k_d)
+        noise = torch.randn(tgt.values.shape, generator=g).to(dev)
+        t_d = t_step.to(dev)
+        xt = torch.where(tgt.valid[..., None], q_sample(tgt.values, t_d, noise), torch.zeros_like(noise))
+        return dict(
+            x=xt, x_pos=tgt.pos, x_valid=tgt.valid, t=t_d, cond=cond.cond, cond_pos=cond.cond_pos,
+            cond_kind=cond.cond_kind, text=feats, text_valid=tvalid, target=tgt.values,
+            n_pseudo=n_pseudo, n_no_given=int((~given.any(dim=1)).sum()),
+        )
+
+    def train_step(self, batch: dict) -> dict:
+        self.model.train()
+        inp = self.prepare(batch)
+        with self.autocast():
+            pred = self.net(
+                inp["x"], inp["x_pos"], inp["x_valid"], inp["t"], inp["cond"], inp["cond_pos"], inp["cond_kind"],
+                inp["text"], inp["text_valid"],
+            )
+        loss = x0_loss(pred, inp["target"], inp["x_valid"])
+        self.opt.zero_grad(set_to_none=True)
+        self.scaler.scale(loss).backward()
+        if self.t.grad_clip > 0:
+            self.scaler.unscale_(self.opt)
+            torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.t.grad_clip)
+        self.scaler.step(self.opt)
+        self.scaler.update()
+        self.step += 1
+        if self.step % self.t.ema_every == 0:
+            copy_only = self.step <= self.t.ema_start
+            ema_update(self.ema, self.model, self.t.ema_decay, copy_only)
+            self.counters["ema_updates"] += 1
+            self.counters["ema_copies"] += int(copy_only)
+        self.counters["pseudo_rows"] += inp["n_pseudo"]
+        self.counters["pseudo_steps"] += int(inp["n_pseudo"] > 0)
+        self.counters["no_given_rows"] += inp["n_no_given"]
+        return {"loss": float(loss.detach()), "pseudo": inp["n_pseudo"]}
+
+    # -- state ------------------------------------------------------------------------------
+    def rng_state(self) -> dict:
+        s = {
+            "python": random.getstate(),
+            "numpy": np.random.get_state(),
+            "torch": torch.get_rng_state(),
+            "train": self.gen.get_state(),
+        }
+        if torch.cuda.is_available():
+            s["cuda"] = torch.cuda.get_rng_state_all()
+        return s
+
+    def set_rng_state(self, s: dict) -> None:
+        random.setstate(s["python"])
+        np.random.set_state(s["numpy"])
+        torch.set_rng_state(s["torch"])
+        self.gen.set_state(s["train"])
+        if "cuda" in s and torch.cuda.is_available() and len(s["cuda"]) == torch.cuda.device_count():
+            torch.cuda.set_rng_state_all(s["cuda"])
+
+    def state(self) -> dict:
+        return {
+            "model": self.model.state_dict(),
+            "ema": self.ema.state_dict(),
+            "optimizer": self.opt.state_dict(),
+            "scaler": self.scaler.state_dict(),
+            "step": self.step,
+            "counters": dict(self.counters),
+        }
+
+    def load_state(self, ck: dict) -> None:
+        self.model.load_state_dict(ck["model"])
+        self.ema.load_state_dict(ck["ema"])
+        self.opt.load_state_dict(ck["optimizer"])
+        self.scaler.load_state_dict(ck["scaler"])
+        self.step = int(ck["step"])
+        self.counters.update(ck.get("counters", {}))
+
+
+# ---------------------------------------------------------------------------------------------
+# the run
+# ---------------------------------------------------------------------------------------------
+
+
+def _git_commit() -> str | None:
+    try:
+        out = subprocess.run(
+            ["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5
+        )
+        return out.stdout.strip() or None
+    except Exception:
+        return None
+
+
+def _atomic_save(obj, path: Path) -> None:
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(obj, tmp)
+    os.replace(tmp, path)
+
+
+def _setup_distributed(device_arg: str | None):
+    world = int(os.environ.get("WORLD_SIZE", "1"))
+    rank = int(os.environ.get("RANK", "0"))
+    local = int(os.environ.get("LOCAL_RANK", "0"))
+    dev = device_arg or ("cuda" if torch.cuda.is_available() else "cpu")
+    if dev == "cuda":
+        if not torch.cuda.is_available():
+            raise SystemExit("--device cuda: no CUDA device")
+        torch.cuda.set_device(local)
+        dev = f"cuda:{local}"
+    if world > 1:
+        dist.init_process_group("nccl" if dev.startswith("cuda") else "gloo")
+    return rank, world, dev
+
+
+def train(
+    cfg: Config | None,
+    data_root: str | Path,
+    out_dir: str | Path,
+    *,
+    steps: int | None = None,
+    device: str | None = None,
+    resume: bool = False,
+    batch_size: int | None = None,
+    quiet: bool = False,
+    argv: list[str] | None = None,
+) -> Path:
+    """Train (or resume) a run; returns RUN_DIR/checkpoint.pt."""
+    from pmg import data as pdata
+    from pmg.text import load_text_encoder
+
+    rank, world, dev = _setup_distributed(device)
+    out = Path(out_dir)
+    ck_path = out / CHECKPOINT
+    ck = None
+    if resume:
+        if not ck_path.is_file():
+            raise SystemExit(f"--resume: {ck_path} does not exist")
+        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        saved = Config.from_dict(ck["config"])
+        if cfg is not None and cfg.model.to_dict() | {"text_dim": 0} != saved.model.to_dict() | {"text_dim": 0}:
+            raise SystemExit("--resume: the model section of --config differs from the checkpoint's")
+        cfg = saved
+    elif ck_path.exists():
+        raise SystemExit(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
+    if cfg is None:
+        raise SystemExit("--config is required unless --resume")
+    if steps is not None:
+        cfg.train.steps = int(steps)
+    if batch_size is not None:
+        cfg.train.batch_size = int(batch_size)
+    tc = cfg.train
+    if tc.batch_size % world:
+        raise SystemExit(f"train.batch_size {tc.batch_size} is not divisible by {world} processes")
+    per_rank = tc.batch_size // world
+    is0 = rank == 0
+    if is0:
+        out.mkdir(parents=True, exist_ok=True)
+
+    # seeds (model init identical on every rank; the run's own draws come from Trainer.gen)
+    random.seed(tc.seed)
+    np.random.seed(tc.seed)
+    torch.manual_seed(tc.seed)
+
+    encoder = load_text_encoder(cfg.text.kind, **cfg.text.encoder_kwargs()).to(dev)
+    cfg.model.text_dim = encoder.dim
+    model = PMGModel(cfg.model)
+    text = TextFeatures(encoder, dev, cache=tc.cache_text)
+    trainer = Trainer(cfg, model, text, dev, rank, world)
+
+    mean, std = pdata.load_mean_std(data_root)
+    ds = pdata.MotionDataset(data_root, cfg.data.split, mean, std, train=True, **cfg.data.options)
+    sampler = ResumableSampler(ds, world, rank, tc.seed)
+    steps_per_epoch = sampler.num_samples // per_rank
+    if steps_per_epoch < 1:
+        raise SystemExit(f"{len(ds)} samples are fewer than one batch of {per_rank} per process")
+    epoch, batch_in_epoch = 0, 0
+    if ck is not None:
+        trainer.load_state(ck)
+        epoch, batch_in_epoch = int(ck["epoch"]), int(ck["batch_in_epoch"])
+        rng = ck["rng"]
+        if rank > 0:
+            side = out / "rng" / f"rank{rank}.pt"
+            rng = torch.load(side, weights_only=False) if side.is_file() else None
+        if rng is not None:
+            trainer.set_rng_state(rng)
+
+    config_dict = cfg.to_dict()
+    if is0:
+        (out / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
+        print(
+            f"pmg-train: {cfg.name}: {count_parameters(model) / 1e6:.3f}M parameters, {len(ds)} samples, "
+            f"{steps_per_epoch} steps/epoch, batch {tc.batch_size} ({world} x {per_rank}), device {dev}, "
+            f"step {trainer.step} -> {tc.steps}",
+            file=sys.stderr,
+        )
+    provenance = {
+        "command": " ".join(argv if argv is not None else sys.argv),
+        "git_commit": _git_commit(),
+        "data": str(Path(data_root).resolve()),
+        "world_size": world,
+        "device": dev,
+    }
+
+    def save():
+        if world > 1:  # every rank's RNG so a resume continues each stream
+            (out / "rng").mkdir(exist_ok=True)
+            if rank > 0:
+                _atomic_save(trainer.rng_state(), out / "rng" / f"rank{rank}.pt")
+            dist.barrier()
+        if is0:
+            _atomic_save(
+                {
+                    "format": "pmg-checkpoint/1",
+                    "config": config_dict,
+                    **trainer.state(),
+                    "epoch": epoch,
+                    "batch_in_epoch": batch_in_epoch,
+                    "rng": trainer.rng_state(),
+                    "normalization": {"mean": np.asarray(mean, np.float32).tolist(), "std": np.asarray(std, np.float32).tolist()},
+                    "provenance": {**provenance, "steps": trainer.step, "text_truncated": text.truncated},
+                },
+                ck_path,
+            )
+
+    loader_gen = torch.Generator().manual_seed(tc.seed)  # keeps DataLoader off the global RNG
+
+    def loader_at(ep: int, skip_batches: int):
+        sampler.set_position(ep, skip_batches * per_rank)
+        return iter(
+            DataLoader(
+                SeededItems(ds, tc.seed), batch_size=per_rank, sampler=sampler, drop_last=True,
+                collate_fn=pdata.collate, num_workers=tc.num_workers, generator=loader_gen,
+                persistent_workers=False, pin_memory=dev.startswith("cuda"),
+            )
+        )
+
+    try:
+        from tqdm import tqdm
+    except ImportError:  # pragma: no cover
+        tqdm = None
+    bar = None
+    if is0 and not quiet and tqdm is not None:
+        bar = tqdm(total=tc.steps, initial=trainer.step, desc=cfg.name, dynamic_ncols=True)
+
+    log_f = open(out / LOG, "a") if is0 else None
+    it = loader_at(epoch, batch_in_epoch)
+    t0 = time.time()
+    last_t, last_step = t0, trainer.step
+    acc_loss, acc_n, acc_pseudo = 0.0, 0, 0
+    try:
+        while trainer.step < tc.steps:
+            try:
+                batch = next(it)
+            except StopIteration:
+                epoch, batch_in_epoch = epoch + 1, 0
+                it = loader_at(epoch, 0)
+                continue
+            batch_in_epoch += 1
+            r = trainer.train_step(batch)
+            acc_loss, acc_n, acc_pseudo = acc_loss + r["loss"], acc_n + 1, acc_pseudo + r["pseudo"]
+            if bar is not None:
+                bar.update(1)
+                bar.set_postfix(loss=f"{r['loss']:.4f}")
+            if trainer.step % tc.log_every == 0 or trainer.step == tc.steps:
+                mean_loss = acc_loss / acc_n
+                if world > 1:
+                    v = torch.tensor([mean_loss, float(acc_pseudo)], device=dev)
+                    dist.all_reduce(v)
+                    mean_loss, acc_pseudo = float(v[0]) / world, int(v[1])
+                now = time.time()
+                if is0:
+                    rec = {
+                        "step": trainer.step,
+                        "epoch": epoch,
+                        "loss": mean_loss,
+                        "lr": trainer.opt.param_groups[0]["lr"],
+                        "pseudo": acc_pseudo,
+                        **trainer.counters,
+                        "text_cached": len(text.cache),
+                        "time": round(now - t0, 3),
+                        "steps_per_s": round((trainer.step - last_step) / max(now - last_t, 1e-9), 3),
+                    }
+                    log_f.write(json.dumps(rec) + "\n")
+                    log_f.flush()
+                last_t, last_step = now, trainer.step
+                acc_loss, acc_n, acc_pseudo = 0.0, 0, 0
+            if trainer.step % tc.ckpt_every == 0 and trainer.step < tc.steps:
+                save()
+        save()
+    finally:
+        if bar is not None:
+            bar.close()
+        if log_f is not None:
+            log_f.close()
+        if world > 1:
+            dist.barrier()
+            dist.destroy_process_group()
+    return ck_path
+
+
+def main(argv: list[str] | None = None) -> None:
+    p = argparse.ArgumentParser(prog="pmg-train", description="Train PMG (Algorithm 1 of arXiv 2503.13300).")
+    p.add_argument("--config", help="TOML config (models/configs/*.toml); optional with --resume")
+    p.add_argument("--data", required=True, help="dataset directory (pmg.data layout)")
+    p.add_argument("--out", required=True, help="run directory: checkpoint.pt, config.json, log.jsonl")
+    p.add_argument("--steps", type=int, help="total optimizer steps (overrides train.steps)")
+    p.add_argument("--batch-size", type=int, help="global batch size (overrides train.batch_size)")
+    p.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda when available")
+    p.add_argument("--resume", action="store_true", help="continue RUN_DIR/checkpoint.pt exactly")
+    p.add_argument("--threads", type=int, help="torch CPU threads")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    a = p.parse_args(argv)
+    if a.threads:
+        torch.set_num_threads(a.threads)
+    cfg = load_config(a.config) if a.config else None
+    train(
+        cfg, a.data, a.out, steps=a.steps, device=a.device, resume=a.resume, batch_size=a.batch_size,
+        quiet=a.quiet, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]),
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,169 @@
+import json
+import math
+
+import pytest
+import torch
+
+from pmg.config import configs_dir, load_config
+from pmg.model import load_checkpoint
+from pmg.motion import given_mask
+from pmg.train import TextFeatures, Trainer, main, train
+
+pdata = pytest.importorskip("pmg.data")
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    pdata.write_synthetic_dataset(root, n_clips=24, seed=0)
+    return root
+
+
+@pytest.fixture(autouse=True)
+def one_thread():
+    # two shared cores: intra-op threads spin against each other (40x slower LayerNorm)
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
+def tiny_cfg(**train):
+    cfg = load_config(configs_dir() / "tiny.toml")
+    for k, v in train.items():
+        setattr(cfg.train, k, v)
+    return cfg
+
+
+def read_log(run):
+    return [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+
+
+def test_train_loss_down_with_ema_and_pseudo_frames(data_dir, tmp_path):
+    run = tmp_path / "run"
+    main(["--config", str(configs_dir() / "tiny.toml"), "--data", str(data_dir), "--out", str(run),
+          "--steps", "40", "--device", "cpu", "--quiet"])
+    log = read_log(run)
+    assert [r["step"] for r in log] == list(range(1, 41))
+    assert all(math.isfinite(r["loss"]) for r in log)
+    # per-batch losses are too noisy (random t, k, given frames) to compare a few of them:
+    # compare the loss on fixed inputs before and after training
+    init = fixed_inputs_loss(data_dir, _fresh_model())
+    trained = fixed_inputs_loss(data_dir, load_checkpoint(run / "checkpoint.pt", weights="model")[1])
+    ema = fixed_inputs_loss(data_dir, load_checkpoint(run / "checkpoint.pt")[1])
+    assert trained < 0.8 * init and ema < init, (init, trained, ema)
+    end = log[-1]
+    assert end["ema_updates"] == 4 and end["ema_copies"] == 1  # steps 10 (copy), 20, 30, 40
+    assert end["pseudo_rows"] > 0 and end["pseudo_steps"] > 0
+    assert all(r["pseudo"] == 0 for r in log[:10])  # pseudo_start = 10
+    config, model = load_checkpoint(run / "checkpoint.pt")
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["step"] == 40 and config["model"]["text_dim"] == 32 and len(ck["normalization"]["mean"]) == 267
+    assert not model.training
+    for k, v in model.state_dict().items():
+        assert torch.equal(v, ck["ema"][k])
+    assert any(not torch.equal(ck["ema"][k], ck["model"][k]) for k in ck["model"])
+    # an existing run is never overwritten
+    with pytest.raises(SystemExit):
+        main(["--config", str(configs_dir() / "tiny.toml"), "--data", str(data_dir), "--out", str(run), "--quiet"])
+
+
+def _fresh_model():
+    from pmg.model import PMGModel
+
+    cfg = tiny_cfg()
+    cfg.model.text_dim = 32
+    torch.manual_seed(5)
+    return PMGModel(cfg.model)
+
+
+def fixed_inputs_loss(data_dir, model, reps=3):
+    """x0 loss of `model` (eval) on every train clip (uncropped), 3 fixed draws of t, k, frames."""
+    from pmg.diffusion import x0_loss
+
+    mean, std = pdata.load_mean_std(data_dir)
+    ds = pdata.MotionDataset(data_dir, "train", mean, std, train=False)
+    batch = pdata.collate([ds[i] for i in range(len(ds))])
+    tr = _trainer(tau=0.0, text_dropout=0.0)
+    model.eval()
+    total = 0.0
+    for _ in range(reps):
+        inp = tr.prepare(batch)
+        with torch.no_grad():
+            p = model(*(inp[k] for k in ("x", "x_pos", "x_valid", "t", "cond", "cond_pos", "cond_kind", "text", "text_valid")))
+        total += float(x0_loss(p, inp["target"], inp["x_valid"]))
+    return total / reps
+
+
+def test_resume_is_exact(data_dir, tmp_path):
+    kw = dict(pseudo_start=2, ema_start=4, ema_every=2, ckpt_every=100, log_every=1)
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(tiny_cfg(**kw), data_dir, a, steps=14, device="cpu", quiet=True)
+    train(tiny_cfg(**kw), data_dir, b, steps=7, device="cpu", quiet=True)
+    train(None, data_dir, b, steps=14, device="cpu", resume=True, quiet=True)
+    ca = torch.load(a / "checkpoint.pt", weights_only=False)
+    cb = torch.load(b / "checkpoint.pt", weights_only=False)
+    assert ca["step"] == cb["step"] == 14
+    for key in ("model", "ema"):
+        for k in ca[key]:
+            assert torch.equal(ca[key][k], cb[key][k]), (key, k)
+    oa, ob = ca["optimizer"]["state"], cb["optimizer"]["state"]
+    for i in oa:
+        for k in oa[i]:
+            assert torch.equal(torch.as_tensor(oa[i][k]), torch.as_tensor(ob[i][k]))
+    assert ca["counters"] == cb["counters"] and ca["counters"]["pseudo_rows"] > 0
+    la, lb = read_log(a), read_log(b)
+    assert [r["loss"] for r in la] == [r["loss"] for r in lb]
+
+
+def _trainer(**train_kw):
+    from pmg.text import load_text_encoder
+
+    cfg = tiny_cfg(**train_kw)
+    enc = load_text_encoder("tiny-random")
+    cfg.model.text_dim = enc.dim
+    torch.manual_seed(0)
+    from pmg.model import PMGModel
+
+    return Trainer(cfg, PMGModel(cfg.model), TextFeatures(enc, "cpu"), "cpu")
+
+
+def _batch(B=6, T=30):
+    g = torch.Generator().manual_seed(3)
+    lengths = torch.randint(12, T + 1, (B,), generator=g)
+    motion = torch.randn(B, T, 267, generator=g) * (torch.arange(T)[None, :, None] < lengths[:, None, None])
+    return {"motion": motion, "length": lengths, "text": ["a person walks forward"] * B}
+
+
+def test_prepare_no_given_rows_use_the_kind3_slot():
+    tr = _trainer(zeta=1.0, tau=0.0)
+    b = _batch()
+    inp = tr.prepare(b)
+    assert (inp["cond_kind"][:, 0] == 3).all() and (inp["cond_kind"][:, 1:] == 0).all()
+    # every real frame is a target, in order
+    assert inp["x_valid"].sum(1).tolist() == b["length"].tolist()
+    for i, n in enumerate(b["length"].tolist()):
+        assert inp["x_pos"][i, :n].tolist() == list(range(n))
+        assert torch.equal(inp["target"][i, :n], b["motion"][i, :n])
+    assert inp["n_no_given"] == 6
+
+
+def test_prepare_given_frames_masked_and_pseudo_frames_replace_earlier_stages():
+    tr = _trainer(zeta=0.0, tau=1.0, pseudo_start=0)
+    b = _batch(B=16)
+    inp = tr.prepare(b)
+    kind, pos = inp["cond_kind"], inp["cond_pos"]
+    assert ((kind == 1).sum(1) >= 1).all() and ((kind == 1).sum(1) <= 2).all()
+    gm = torch.as_tensor(given_mask())
+    for i in range(16):
+        for j in range(kind.shape[1]):
+            f = b["motion"][i, pos[i, j]]
+            if kind[i, j] == 1:  # masked given frame
+                assert torch.equal(inp["cond"][i, j], f * gm)
+            elif kind[i, j] == 2:  # EMA prediction, not the ground truth
+                assert not torch.allclose(inp["cond"][i, j], f)
+        # targets and conditions never overlap
+        tp = set(inp["x_pos"][i][inp["x_valid"][i]].tolist())
+        cp = set(pos[i][kind[i] > 0].tolist())
+        assert tp and not tp & cp
+    assert inp["n_pseudo"] == int(((kind == 2).sum(1) > 0).sum()) > 0
