@@ -1,0 +1,90 @@
+//! The engine's request and result types: the seam between the front ends
+//! (HTTP, gRPC, CLI) and the engine. Front ends validate before building a
+//! `GenerateRequest`; the engine trusts these values.
+
+/// Joints of one pose: 22 joints (HumanML3D order), x y z in metres, +Y up.
+pub type Pose = [[f32; 3]; 22];
+
+/// A user's given pose at a frame index (0-based), in the user's world coordinates.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Keyframe {
+    pub frame: usize,
+    pub joints: Pose,
+}
+
+/// A validated generation request.
+#[derive(Debug, Clone)]
+pub struct GenerateRequest {
+    pub text: String,
+    /// Token ids of `text` from the bundle's tokenizer (special tokens included).
+    pub token_ids: Vec<i64>,
+    pub frames: usize,
+    /// Sorted by frame, unique, all `< frames`.
+    pub keyframes: Vec<Keyframe>,
+    pub stages: usize,
+    pub steps: usize,
+    pub guidance: f32,
+    pub seed: u64,
+    pub samples: usize,
+    /// Also return the 267-dim de-normalized features per frame.
+    pub want_features: bool,
+}
+
+/// Frames that one stage of one sample produced, in world space.
+#[derive(Debug, Clone)]
+pub struct StageUpdate {
+    pub sample: usize,
+    /// 1-based stage number; `stages` is how many stages this request has.
+    pub stage: usize,
+    pub stages: usize,
+    pub frames: Vec<usize>,
+    /// One pose per entry of `frames`.
+    pub joints: Vec<Pose>,
+}
+
+/// How closely a given frame was met: the largest joint distance (metres)
+/// between the requested pose and the output at that frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct KeyframeReport {
+    pub frame: usize,
+    pub max_joint_error: f32,
+}
+
+/// One generated motion.
+#[derive(Debug, Clone)]
+pub struct SampleResult {
+    /// World-space joints, one pose per frame.
+    pub joints: Vec<Pose>,
+    /// `stage_frames[k]` = the frames stage k+1 produced.
+    pub stage_frames: Vec<Vec<usize>>,
+    pub keyframes: Vec<KeyframeReport>,
+    /// De-normalized 267-dim features per frame, when asked for.
+    pub features: Option<Vec<Vec<f32>>>,
+}
+
+/// Wall-clock milliseconds spent in each part of a request.
+#[derive(Debug, Clone, Default)]
+pub struct Timings {
+    pub queue_ms: f64,
+    pub text_ms: f64,
+    /// Wall time of each stage of the job (its samples step together).
+    pub stage_ms: Vec<f64>,
+    pub total_ms: f64,
+}
+
+#[derive(Debug, Clone)]
+pub struct GenerateResult {
+    pub samples: Vec<SampleResult>,
+    pub seed: u64,
+    pub model_id: String,
+    pub timings: Timings,
+}
+
+/// What the engine sends on a job's channel: zero or more `Stage` updates in
+/// order, then exactly one `Done` or `Failed`.
+#[derive(Debug, Clone)]
+pub enum JobEvent {
+    Stage(StageUpdate),
+    Done(GenerateResult),
+    Failed(String),
+}

@@ -1,0 +1,116 @@
+//! Prometheus metrics, one registry for the process. The engine records the
+//! inner timings; the front ends record requests by outcome.
+
+use prometheus::{
+    exponential_buckets, Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter,
+    IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
+};
+use std::sync::LazyLock;
+
+pub struct Metrics {
+    pub registry: Registry,
+    /// labels: protocol (http, grpc), outcome (ok, invalid, overloaded, timeout, cancelled, error)
+    pub requests: IntCounterVec,
+    /// labels: protocol
+    pub request_seconds: HistogramVec,
+    pub queue_seconds: Histogram,
+    pub text_encode_seconds: Histogram,
+    /// labels: stage (1-based)
+    pub stage_seconds: HistogramVec,
+    pub step_seconds: Histogram,
+    /// Jobs sent per denoiser call.
+    pub batch_size: Histogram,
+    pub in_flight: IntGauge,
+    pub queue_depth: IntGauge,
+    pub cancelled: IntCounter,
+}
+
+fn seconds_buckets() -> Vec<f64> {
+    exponential_buckets(0.0005, 2.0, 18).expect("valid buckets")
+}
+
+impl Metrics {
+    fn new() -> Metrics {
+        let registry = Registry::new();
+        let requests = IntCounterVec::new(
+            Opts::new("pmg_requests_total", "Generation requests by protocol and outcome"),
+            &["protocol", "outcome"],
+        )
+        .expect("metric");
+        let request_seconds = HistogramVec::new(
+            HistogramOpts::new("pmg_request_duration_seconds", "Whole request duration")
+                .buckets(seconds_buckets()),
+            &["protocol"],
+        )
+        .expect("metric");
+        let queue_seconds = Histogram::with_opts(
+            HistogramOpts::new("pmg_queue_duration_seconds", "Time a job waited before its first step")
+                .buckets(seconds_buckets()),
+        )
+        .expect("metric");
+        let text_encode_seconds = Histogram::with_opts(
+            HistogramOpts::new("pmg_text_encode_duration_seconds", "Text encoder call duration")
+                .buckets(seconds_buckets()),
+        )
+        .expect("metric");
+        let stage_seconds = HistogramVec::new(
+            HistogramOpts::new("pmg_stage_duration_seconds", "Duration of one stage of one job")
+                .buckets(seconds_buckets()),
+            &["stage"],
+        )
+        .expect("metric");
+        let step_seconds = Histogram::with_opts(
+            HistogramOpts::new("pmg_step_duration_seconds", "Duration of one denoiser step (one batch)")
+                .buckets(seconds_buckets()),
+        )
+        .expect("metric");
+        let batch_size = Histogram::with_opts(
+            HistogramOpts::new("pmg_batch_size", "Jobs per denoiser call")
+                .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]),
+        )
+        .expect("metric");
+        let in_flight = IntGauge::new("pmg_in_flight_requests", "Requests being served").expect("metric");
+        let queue_depth = IntGauge::new("pmg_queue_depth", "Jobs waiting in the engine queue").expect("metric");
+        let cancelled = IntCounter::new("pmg_cancelled_jobs_total", "Jobs dropped because the client went away")
+            .expect("metric");
+        for c in [
+            Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(request_seconds.clone()),
+            Box::new(queue_seconds.clone()),
+            Box::new(text_encode_seconds.clone()),
+            Box::new(stage_seconds.clone()),
+            Box::new(step_seconds.clone()),
+            Box::new(batch_size.clone()),
+            Box::new(in_flight.clone()),
+            Box::new(queue_depth.clone()),
+            Box::new(cancelled.clone()),
+        ] {
+            registry.register(c).expect("unique metric names");
+        }
+        Metrics {
+            registry,
+            requests,
+            request_seconds,
+            queue_seconds,
+            text_encode_seconds,
+            stage_seconds,
+            step_seconds,
+            batch_size,
+            in_flight,
+            queue_depth,
+            cancelled,
+        }
+    }
+
+    /// The Prometheus text exposition of every metric.
+    pub fn render(&self) -> String {
+        let mut out = Vec::new();
+        TextEncoder::new()
+            .encode(&self.registry.gather(), &mut out)
+            .expect("text encoding of metrics");
+        String::from_utf8(out).expect("prometheus text is UTF-8")
+    }
+}
+
+/// The process-wide metrics.
+pub static METRICS: LazyLock<Metrics> = LazyLock::new(Metrics::new);

@@ -1,0 +1,289 @@
+//! Bundle loading: the tiny bundle loads, and every kind of broken bundle is refused
+//! with an error naming the file (or manifest key) and the problem.
+//!
+//! ONNX Runtime comes from `ORT_DYLIB_PATH`, else the repository's `models/.venv`.
+//! A missing tiny bundle fails the tests.
+
+use std::path::{Path, PathBuf};
+
+use pmg_server::bundle::{sha256_file, Bundle, BundleError, LoadOptions, TokenizeError};
+use serde_json::Value;
+
+fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .unwrap()
+        .to_path_buf()
+}
+
+fn ort_dylib() -> PathBuf {
+    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|s| !s.is_empty()) {
+        return PathBuf::from(p);
+    }
+    let lib = repo().join("models/.venv/lib");
+    std::fs::read_dir(&lib)
+        .ok()
+        .and_then(|rd| {
+            rd.flatten().find_map(|py| {
+                let capi = py.path().join("site-packages/onnxruntime/capi");
+                std::fs::read_dir(capi)
+                    .ok()?
+                    .flatten()
+                    .map(|e| e.path())
+                    .find(|p| {
+                        p.file_name()
+                            .and_then(|n| n.to_str())
+                            .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                    })
+            })
+        })
+        .unwrap_or_else(|| {
+            panic!(
+                "ONNX Runtime not found: set ORT_DYLIB_PATH (none under {})",
+                lib.display()
+            )
+        })
+}
+
+fn tiny() -> PathBuf {
+    let d = repo().join("models/bundles/tiny");
+    assert!(
+        d.join("manifest.json").is_file(),
+        "the tiny bundle is missing at {}",
+        d.display()
+    );
+    d
+}
+
+fn opts() -> LoadOptions {
+    LoadOptions {
+        ort_dylib: Some(ort_dylib()),
+        ..LoadOptions::default()
+    }
+}
+
+/// A scratch copy of the tiny bundle, removed on drop.
+struct Scratch(PathBuf);
+
+impl Drop for Scratch {
+    fn drop(&mut self) {
+        let _ = std::fs::remove_dir_all(&self.0);
+    }
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().flatten() {
+        let p = e.path();
+        let q = to.join(e.file_name());
+        if p.is_dir() {
+            copy_dir(&p, &q);
+        } else {
+            std::fs::copy(&p, &q).unwrap();
+        }
+    }
+}
+
+fn scratch(tag: &str) -> Scratch {
+    let d = std::env::temp_dir().join(format!("pmg-bundle-test-{}-{tag}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    copy_dir(&tiny(), &d);
+    Scratch(d)
+}
+
+fn manifest(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("manifest.json")).unwrap()).unwrap()
+}
+
+fn write_manifest(dir: &Path, m: &Value) {
+    std::fs::write(
+        dir.join("manifest.json"),
+        serde_json::to_string_pretty(m).unwrap(),
+    )
+    .unwrap();
+}
+
+/// Change the manifest of a scratch copy and load it.
+fn with_manifest(tag: &str, edit: impl FnOnce(&mut Value)) -> BundleError {
+    let s = scratch(tag);
+    let mut m = manifest(&s.0);
+    edit(&mut m);
+    write_manifest(&s.0, &m);
+    Bundle::load_with(&s.0, &opts()).expect_err("a broken bundle is refused")
+}
+
+/// Replace a file of a scratch copy (and its hash when `rehash`) and load it.
+fn with_file(tag: &str, rel: &str, bytes: &[u8], rehash: bool) -> BundleError {
+    let s = scratch(tag);
+    std::fs::write(s.0.join(rel), bytes).unwrap();
+    if rehash {
+        let mut m = manifest(&s.0);
+        m["files"][rel] = Value::String(sha256_file(&s.0.join(rel)).unwrap());
+        write_manifest(&s.0, &m);
+    }
+    Bundle::load_with(&s.0, &opts()).expect_err("a broken bundle is refused")
+}
+
+#[test]
+fn the_tiny_bundle_loads() {
+    let b = Bundle::load_with(&tiny(), &opts()).expect("tiny bundle loads");
+    assert_eq!(b.model_id(), "pmg-tiny-random");
+    assert_eq!(b.manifest.motion.feature_dim, 267);
+    assert_eq!(b.manifest.normalization.mean.len(), 267);
+    assert_eq!(b.normalizer.std.len(), 267);
+    assert!(b.manifest.graphs.denoiser.int8.is_some());
+    let ids = b.tokenize("a person walks forward").unwrap();
+    assert!(ids.len() >= 3);
+    assert!(
+        !b.tokenize("").unwrap().is_empty(),
+        "the empty text has its special tokens"
+    );
+    let long = "walk ".repeat(40);
+    match b.tokenize(&long) {
+        Err(TokenizeError::TooLong { tokens, max }) => {
+            assert_eq!(max, b.manifest.text_encoder.max_tokens);
+            assert!(tokens > max);
+        }
+        other => panic!("expected TooLong, got {other:?}"),
+    }
+}
+
+type Edit = Box<dyn FnOnce(&mut Value)>;
+
+#[test]
+fn manifest_problems_name_the_key() {
+    let cases: Vec<(&str, Edit, &str)> = vec![
+        (
+            "format",
+            Box::new(|m| m["format"] = "pmg-bundle/2".into()),
+            "manifest.json:format",
+        ),
+        (
+            "missing",
+            Box::new(|m| {
+                m["motion"].as_object_mut().unwrap().remove("fps");
+            }),
+            "manifest.json:motion.fps",
+        ),
+        (
+            "fdim",
+            Box::new(|m| m["motion"]["feature_dim"] = 263.into()),
+            "manifest.json:motion.feature_dim",
+        ),
+        (
+            "joints",
+            Box::new(|m| m["motion"]["joints"] = 21.into()),
+            "manifest.json:motion.joints",
+        ),
+        (
+            "std0",
+            Box::new(|m| m["normalization"]["std"][5] = 0.0.into()),
+            "manifest.json:normalization.std",
+        ),
+        (
+            "mean266",
+            Box::new(|m| {
+                m["normalization"]["mean"].as_array_mut().unwrap().pop();
+            }),
+            "manifest.json:normalization.mean",
+        ),
+        (
+            "solver",
+            Box::new(|m| m["sampler"]["solver_type"] = "bh1".into()),
+            "manifest.json:sampler.solver_type",
+        ),
+        (
+            "pred",
+            Box::new(|m| m["diffusion"]["prediction_type"] = "epsilon".into()),
+            "manifest.json:diffusion.prediction_type",
+        ),
+        (
+            "kind",
+            Box::new(|m| m["text_encoder"]["kind"] = "gpt".into()),
+            "manifest.json:text_encoder.kind",
+        ),
+        (
+            "maxf",
+            Box::new(|m| m["motion"]["max_frames"] = 1000.into()),
+            "manifest.json:motion.max_frames",
+        ),
+    ];
+    for (tag, edit, want) in cases {
+        let e = with_manifest(tag, edit);
+        assert_eq!(e.file, want, "{tag}: {e}");
+        assert!(!e.problem.is_empty());
+    }
+}
+
+#[test]
+fn file_problems_name_the_file() {
+    // a changed file no longer matches its hash
+    let e = with_file("hash", "tokenizer.json", b"{}", false);
+    assert_eq!(e.file, "tokenizer.json");
+    assert!(e.problem.contains("sha256 mismatch"), "{e}");
+
+    // a listed file that is missing
+    let s = scratch("missing");
+    std::fs::remove_file(s.0.join("fsd.int8.onnx")).unwrap();
+    let e = Bundle::load_with(&s.0, &opts()).unwrap_err();
+    assert_eq!(e.file, "fsd.int8.onnx");
+    assert!(e.problem.contains("missing"), "{e}");
+
+    // a graph the manifest names but does not list in files
+    let e = with_manifest("unlisted", |m| {
+        m["files"].as_object_mut().unwrap().remove("fsd.onnx");
+    });
+    assert_eq!(e.file, "fsd.onnx");
+    assert!(e.problem.contains("not listed"), "{e}");
+
+    // a path that leaves the bundle
+    let e = with_manifest("escape", |m| {
+        m["files"]["../outside.bin"] = "0".repeat(64).into();
+    });
+    assert_eq!(e.file, "../outside.bin");
+
+    // not JSON at all
+    let s = scratch("json");
+    std::fs::write(s.0.join("manifest.json"), "{ nope").unwrap();
+    let e = Bundle::load_with(&s.0, &opts()).unwrap_err();
+    assert_eq!(e.file, "manifest.json");
+    assert!(e.problem.contains("JSON"), "{e}");
+
+    // no directory
+    assert!(Bundle::load_with(Path::new("/nonexistent/pmg-bundle"), &opts()).is_err());
+}
+
+#[test]
+fn graph_problems_name_the_graph_file() {
+    // the FSD graph where the denoiser should be: wrong inputs
+    let fsd = std::fs::read(tiny().join("fsd.onnx")).unwrap();
+    let e = with_file("sig", "denoiser.onnx", &fsd, true);
+    assert_eq!(e.file, "denoiser.onnx");
+    assert!(e.problem.contains("input"), "{e}");
+    println!("{e}");
+
+    // an int8 variant is checked too
+    let te = std::fs::read(tiny().join("text_encoder.onnx")).unwrap();
+    let e = with_file("sig8", "fsd.int8.onnx", &te, true);
+    assert_eq!(e.file, "fsd.int8.onnx");
+
+    // not an ONNX file
+    let e = with_file("garbage", "fsd.onnx", b"not a model", true);
+    assert_eq!(e.file, "fsd.onnx");
+    assert!(e.problem.contains("cannot load"), "{e}");
+}
+
+#[test]
+fn hashes_and_graphs_can_be_skipped() {
+    let s = scratch("skip");
+    std::fs::write(s.0.join("fsd.onnx"), b"not a model").unwrap();
+    let b = Bundle::load_with(
+        &s.0,
+        &LoadOptions {
+            verify_hashes: false,
+            check_graphs: false,
+            ort_dylib: None,
+        },
+    );
+    assert!(b.is_ok(), "structure-only load: {:?}", b.err());
+}
