@@ -1,0 +1,12 @@
+# Voluntary disruptions (node drains, upgrades) take one pod at a time.
+apiVersion: policy/v1
+kind: PodDisruptionBudget
+metadata:
+  name: pmg
+  labels:
+    app.kubernetes.io/name: pmg
+spec:
+  maxUnavailable: 1
+  selector:
+    matchLabels:
+      app.kubernetes.io/name: pmg
