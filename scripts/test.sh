@@ -17,3 +17,7 @@ echo "== server/: format, lints, tests"
 cargo fmt --all --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
 cargo test --workspace --locked
+
+echo "== tests/: end to end (bundle exported by models/, served by server/)"
+cargo build -p pmg-server --locked
+PMG_BIN="$root/target/debug/pmg" models/.venv/bin/python -m pytest -q tests

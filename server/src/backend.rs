@@ -32,6 +32,85 @@ pub enum BackendError {
     },
     #[error("graph {graph} has no int8 variant in the bundle")]
     NoInt8 { graph: &'static str },
+    /// `--device cuda` asked for, and ONNX Runtime cannot give it: never a silent CPU run.
+    #[error("--device {device}: {message}")]
+    Device { device: Device, message: String },
+}
+
+/// Where the graphs run.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum Device {
+    /// ONNX Runtime's CPU execution provider.
+    #[default]
+    Cpu,
+    /// ONNX Runtime's CUDA execution provider on this GPU (0-based). Needs the
+    /// ONNX Runtime library of the `onnxruntime-gpu` wheel and the CUDA/cuDNN
+    /// libraries it was built for; when any of that is missing the engine does
+    /// not start (it never falls back to the CPU).
+    Cuda { device_id: i32 },
+}
+
+impl std::fmt::Display for Device {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Device::Cpu => f.write_str("cpu"),
+            Device::Cuda { device_id: 0 } => f.write_str("cuda"),
+            Device::Cuda { device_id } => write!(f, "cuda:{device_id}"),
+        }
+    }
+}
+
+impl std::str::FromStr for Device {
+    type Err = String;
+
+    /// `cpu`, `cuda` (GPU 0) or `cuda:N`.
+    fn from_str(s: &str) -> Result<Device, String> {
+        let s = s.trim().to_ascii_lowercase();
+        match s.as_str() {
+            "cpu" => Ok(Device::Cpu),
+            "cuda" | "gpu" => Ok(Device::Cuda { device_id: 0 }),
+            _ => match s.strip_prefix("cuda:").map(str::parse::<i32>) {
+                Some(Ok(device_id)) if device_id >= 0 => Ok(Device::Cuda { device_id }),
+                _ => Err(format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+            },
+        }
+    }
+}
+
+/// The CUDA execution provider set to fail session creation when it cannot be
+/// registered (ort's default is to log and fall back to the CPU).
+fn cuda_provider(device_id: i32) -> ort::ep::ExecutionProviderDispatch {
+    ort::ep::CUDA::default()
+        .with_device_id(device_id)
+        .build()
+        .error_on_failure()
+}
+
+/// Fails unless the loaded ONNX Runtime library was built with `device`'s provider.
+/// `dylib` is the library's path, for the message.
+pub fn check_device(device: Device, dylib: Option<&Path>) -> Result<(), BackendError> {
+    use ort::ep::ExecutionProvider;
+    match device {
+        Device::Cpu => Ok(()),
+        Device::Cuda { .. } => match ort::ep::CUDA::is_available() {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(BackendError::Device {
+                device,
+                message: format!(
+                    "the ONNX Runtime library{} has no CUDA execution provider (it is a CPU-only \
+                     build); install the onnxruntime-gpu wheel and point ORT_DYLIB_PATH or \
+                     --ort-dylib at its libonnxruntime.so, or run with --device cpu",
+                    dylib
+                        .map(|p| format!(" {}", p.display()))
+                        .unwrap_or_default()
+                ),
+            }),
+            Err(e) => Err(BackendError::Device {
+                device,
+                message: format!("cannot list ONNX Runtime's execution providers: {e}"),
+            }),
+        },
+    }
 }
 
 fn ort_err(e: impl std::fmt::Display) -> BackendError {
@@ -42,7 +121,7 @@ static ENV: OnceLock<Environment> = OnceLock::new();
 static ENV_INIT: Mutex<()> = Mutex::new(());
 
 /// The ONNX Runtime library path the environment is created from: `dylib`, else
-/// `ORT_DYLIB_PATH`, else `None` (ort then looks for the system's `libonnxruntime.so`).
+/// `ORT_DYLIB_PATH`, else `None` (an error: the library must be named).
 pub fn resolve_dylib(dylib: Option<&Path>) -> Option<PathBuf> {
     dylib.map(Path::to_path_buf).or_else(|| {
         std::env::var_os("ORT_DYLIB_PATH")
@@ -75,7 +154,16 @@ pub fn ort_environment(dylib: Option<&Path>) -> Result<&'static Environment, Bac
                 message: e.to_string(),
             })?
         }
-        None => ort::init(),
+        // ort's own fallback (`ort::init()`) panics when no library loads, so a
+        // missing path is reported here instead.
+        None => {
+            return Err(BackendError::Dylib {
+                path: "(none)".into(),
+                message: "no ONNX Runtime library given: set ORT_DYLIB_PATH or pass --ort-dylib \
+                          (scripts/ort-env.sh installs one from the onnxruntime wheel)"
+                    .into(),
+            })
+        }
     };
     let env = builder.with_name("pmg").build().map_err(ort_err)?;
     Ok(ENV.get_or_init(|| env))
@@ -258,6 +346,8 @@ pub struct BackendConfig {
     pub intra_threads: usize,
     /// Use the int8 variant of every graph that has one.
     pub int8: bool,
+    /// Where the graphs run.
+    pub device: Device,
 }
 
 /// The FSD inputs of one call, `[b, l, ...]` row-major, padding zero/false.
@@ -337,6 +427,7 @@ pub struct Backend {
     pad_id: i64,
     /// Which graphs run their int8 variant.
     pub int8: Vec<Graph>,
+    pub device: Device,
 }
 
 impl std::fmt::Debug for Backend {
@@ -344,15 +435,29 @@ impl std::fmt::Debug for Backend {
         f.debug_struct("Backend")
             .field("dims", &self.dims)
             .field("int8", &self.int8)
+            .field("device", &self.device)
             .finish()
     }
 }
 
-fn open(env: &Environment, path: &Path, threads: usize) -> Result<Session, BackendError> {
+fn open(
+    env: &Environment,
+    path: &Path,
+    threads: usize,
+    device: Device,
+) -> Result<Session, BackendError> {
     let mut b = Session::builder(env)
         .map_err(ort_err)?
         .with_optimization_level(GraphOptimizationLevel::Level3)
         .map_err(ort_err)?;
+    if let Device::Cuda { device_id } = device {
+        b = b
+            .with_execution_providers([cuda_provider(device_id)])
+            .map_err(|e| BackendError::Device {
+                device,
+                message: format!("ONNX Runtime cannot use the CUDA execution provider: {e}"),
+            })?;
+    }
     if threads > 0 {
         b = b
             .with_intra_threads(threads)
@@ -368,6 +473,10 @@ impl Backend {
     /// `int8` on and no variant at all, an error) and check their signatures.
     pub fn load(bundle: &Bundle, cfg: &BackendConfig) -> Result<Backend, BackendError> {
         let env = ort_environment(cfg.ort_dylib.as_deref())?;
+        check_device(
+            cfg.device,
+            resolve_dylib(cfg.ort_dylib.as_deref()).as_deref(),
+        )?;
         let dims = bundle.graph_dims();
         let mut int8 = Vec::new();
         let mut sessions = Vec::with_capacity(3);
@@ -379,9 +488,16 @@ impl Backend {
             let path = bundle
                 .graph_path(g, use8)
                 .expect("graph file named by the manifest");
-            let s = open(env, &path, cfg.intra_threads).map_err(|e| BackendError::Graph {
-                graph: g.name(),
-                message: e.to_string(),
+            let s = open(env, &path, cfg.intra_threads, cfg.device).map_err(|e| match e {
+                // the device error names the flag; keep it first
+                BackendError::Device { device, message } => BackendError::Device {
+                    device,
+                    message: format!("{}: {message}", g.name()),
+                },
+                e => BackendError::Graph {
+                    graph: g.name(),
+                    message: e.to_string(),
+                },
             })?;
             check_signature(g, &s, &dims).map_err(|message| BackendError::Graph {
                 graph: g.name(),
@@ -402,6 +518,7 @@ impl Backend {
             dims,
             pad_id: bundle.manifest.text_encoder.pad_id,
             int8,
+            device: cfg.device,
         })
     }
 
@@ -515,4 +632,21 @@ fn extract<'a>(
         });
     }
     Ok(data)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::Device;
+
+    #[test]
+    fn devices_parse() {
+        assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));
+        assert_eq!("CUDA".parse::<Device>(), Ok(Device::Cuda { device_id: 0 }));
+        assert_eq!("cuda:3".parse::<Device>(), Ok(Device::Cuda { device_id: 3 }));
+        assert!("cuda:-1".parse::<Device>().is_err());
+        assert!("tpu".parse::<Device>().unwrap_err().contains("cpu, cuda or cuda:N"));
+        for d in [Device::Cpu, Device::Cuda { device_id: 0 }, Device::Cuda { device_id: 2 }] {
+            assert_eq!(d.to_string().parse::<Device>(), Ok(d));
+        }
+    }
 }

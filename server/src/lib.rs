@@ -9,14 +9,14 @@
 //! - `job`: what callers hand the engine and what they get back.
 //! - `api`: HTTP (axum) and gRPC (tonic) front ends, validation, errors, metrics.
 
-pub mod job;
-pub mod metrics;
 pub mod api;
 pub mod backend;
 pub mod bundle;
+pub mod cli;
 pub mod engine;
+pub mod job;
+pub mod metrics;
 pub mod motion;
 pub mod noise;
 pub mod partition;
 pub mod unipc;
-pub mod cli;

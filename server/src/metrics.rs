@@ -2,14 +2,15 @@
 //! inner timings; the front ends record requests by outcome.
 
 use prometheus::{
-    exponential_buckets, Encoder, Histogram, HistogramOpts, HistogramVec, IntCounter,
+    exponential_buckets, Encoder, Gauge, Histogram, HistogramOpts, HistogramVec, IntCounter,
     IntCounterVec, IntGauge, Opts, Registry, TextEncoder,
 };
 use std::sync::LazyLock;
 
 pub struct Metrics {
     pub registry: Registry,
-    /// labels: protocol (http, grpc), outcome (ok, invalid, overloaded, timeout, cancelled, error)
+    /// labels: protocol (http, grpc), outcome (ok, invalid, overloaded, timeout, cancelled,
+    /// unavailable, error)
     pub requests: IntCounterVec,
     /// labels: protocol
     pub request_seconds: HistogramVec,
@@ -22,7 +23,18 @@ pub struct Metrics {
     pub batch_size: Histogram,
     pub in_flight: IntGauge,
     pub queue_depth: IntGauge,
+    /// Jobs dropped because the client went away (disconnect, dropped stream).
     pub cancelled: IntCounter,
+    /// Jobs dropped by the engine because their request's deadline passed.
+    pub expired: IntCounter,
+    /// Jobs admitted to an engine and not yet finished (running, not queued).
+    pub engine_jobs: IntGauge,
+    /// 1 while the server takes generation requests (engine up, warmed, not draining).
+    pub ready: IntGauge,
+    /// labels: protocol. Requests refused for a missing or wrong API key.
+    pub unauthorized: IntCounterVec,
+    /// Wall time of the start-up warmup generation.
+    pub warmup_seconds: Gauge,
 }
 
 fn seconds_buckets() -> Vec<f64> {
@@ -33,7 +45,10 @@ impl Metrics {
     fn new() -> Metrics {
         let registry = Registry::new();
         let requests = IntCounterVec::new(
-            Opts::new("pmg_requests_total", "Generation requests by protocol and outcome"),
+            Opts::new(
+                "pmg_requests_total",
+                "Generation requests by protocol and outcome",
+            ),
             &["protocol", "outcome"],
         )
         .expect("metric");
@@ -44,24 +59,36 @@ impl Metrics {
         )
         .expect("metric");
         let queue_seconds = Histogram::with_opts(
-            HistogramOpts::new("pmg_queue_duration_seconds", "Time a job waited before its first step")
-                .buckets(seconds_buckets()),
+            HistogramOpts::new(
+                "pmg_queue_duration_seconds",
+                "Time a job waited before its first step",
+            )
+            .buckets(seconds_buckets()),
         )
         .expect("metric");
         let text_encode_seconds = Histogram::with_opts(
-            HistogramOpts::new("pmg_text_encode_duration_seconds", "Text encoder call duration")
-                .buckets(seconds_buckets()),
+            HistogramOpts::new(
+                "pmg_text_encode_duration_seconds",
+                "Text encoder call duration",
+            )
+            .buckets(seconds_buckets()),
         )
         .expect("metric");
         let stage_seconds = HistogramVec::new(
-            HistogramOpts::new("pmg_stage_duration_seconds", "Duration of one stage of one job")
-                .buckets(seconds_buckets()),
+            HistogramOpts::new(
+                "pmg_stage_duration_seconds",
+                "Duration of one stage of one job",
+            )
+            .buckets(seconds_buckets()),
             &["stage"],
         )
         .expect("metric");
         let step_seconds = Histogram::with_opts(
-            HistogramOpts::new("pmg_step_duration_seconds", "Duration of one denoiser step (one batch)")
-                .buckets(seconds_buckets()),
+            HistogramOpts::new(
+                "pmg_step_duration_seconds",
+                "Duration of one denoiser step (one batch)",
+            )
+            .buckets(seconds_buckets()),
         )
         .expect("metric");
         let batch_size = Histogram::with_opts(
@@ -69,10 +96,43 @@ impl Metrics {
                 .buckets(vec![1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]),
         )
         .expect("metric");
-        let in_flight = IntGauge::new("pmg_in_flight_requests", "Requests being served").expect("metric");
-        let queue_depth = IntGauge::new("pmg_queue_depth", "Jobs waiting in the engine queue").expect("metric");
-        let cancelled = IntCounter::new("pmg_cancelled_jobs_total", "Jobs dropped because the client went away")
-            .expect("metric");
+        let in_flight =
+            IntGauge::new("pmg_in_flight_requests", "Requests being served").expect("metric");
+        let queue_depth =
+            IntGauge::new("pmg_queue_depth", "Jobs waiting in the engine queue").expect("metric");
+        let cancelled = IntCounter::new(
+            "pmg_cancelled_jobs_total",
+            "Jobs dropped because the client went away",
+        )
+        .expect("metric");
+        let expired = IntCounter::new(
+            "pmg_expired_jobs_total",
+            "Jobs dropped by the engine because their deadline passed",
+        )
+        .expect("metric");
+        let engine_jobs = IntGauge::new(
+            "pmg_engine_jobs",
+            "Jobs admitted to the engine and not yet finished",
+        )
+        .expect("metric");
+        let ready = IntGauge::new(
+            "pmg_ready",
+            "1 while the server is ready for generation requests",
+        )
+        .expect("metric");
+        let unauthorized = IntCounterVec::new(
+            Opts::new(
+                "pmg_unauthorized_requests_total",
+                "Requests refused for a missing or wrong API key",
+            ),
+            &["protocol"],
+        )
+        .expect("metric");
+        let warmup_seconds = Gauge::new(
+            "pmg_warmup_seconds",
+            "Duration of the start-up warmup generation",
+        )
+        .expect("metric");
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(request_seconds.clone()),
@@ -84,6 +144,11 @@ impl Metrics {
             Box::new(in_flight.clone()),
             Box::new(queue_depth.clone()),
             Box::new(cancelled.clone()),
+            Box::new(expired.clone()),
+            Box::new(engine_jobs.clone()),
+            Box::new(ready.clone()),
+            Box::new(unauthorized.clone()),
+            Box::new(warmup_seconds.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -99,6 +164,11 @@ impl Metrics {
             in_flight,
             queue_depth,
             cancelled,
+            expired,
+            engine_jobs,
+            ready,
+            unauthorized,
+            warmup_seconds,
         }
     }
 

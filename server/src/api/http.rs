@@ -1,0 +1,267 @@
+//! The HTTP API (axum): generation as JSON or as Server-Sent Events, model
+//! info, liveness, readiness, Prometheus metrics and the OpenAPI document.
+//!
+//! The generate handler reads the body itself instead of using axum's `Json`
+//! extractor, so that a wrong content type, an oversized or malformed body and
+//! a wrong field type all get the same structured error body as a rule
+//! violation.
+
+use super::error::ApiError;
+use super::observe::{request_id, RequestObserver};
+use super::pipeline::{self, Deadline, Progress, Submitted};
+use super::types::{GenerateResponse, StageEvent};
+use super::validate;
+use super::AppState;
+use crate::metrics::METRICS;
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::{DefaultBodyLimit, State};
+use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::response::sse::{Event, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use axum::routing::{get, post};
+use axum::{Json, Router};
+use futures::Stream;
+use std::convert::Infallible;
+use std::sync::Arc;
+use tracing::Instrument;
+
+pub const REQUEST_ID: &str = "x-request-id";
+
+pub fn router(state: Arc<AppState>) -> Router {
+    let body_limit = state.config.body_limit;
+    Router::new()
+        .route("/v1/generate", post(generate))
+        .route("/v1/model", get(model))
+        .route("/healthz", get(healthz))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics))
+        .route("/openapi.json", get(openapi))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(body_limit))
+        .with_state(state)
+}
+
+async fn generate(
+    State(app): State<Arc<AppState>>,
+    headers: HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+) -> Response {
+    let id = request_id(headers.get(REQUEST_ID).and_then(|v| v.to_str().ok()));
+    let mut observer = RequestObserver::start("http", &id);
+    let span = observer.span().clone();
+    let mut response = match prepare(&app, &headers, body, &observer)
+        .instrument(span.clone())
+        .await
+    {
+        Err(err) => {
+            observer.fail(&err);
+            err.into_response()
+        }
+        Ok(job) if wants_event_stream(&headers) => event_stream(job, observer).into_response(),
+        Ok(mut job) => match job.finish().instrument(span).await {
+            Ok(result) => {
+                observer.succeed();
+                Json(GenerateResponse::new(
+                    result,
+                    job.fps,
+                    job.frames,
+                    job.want_joints,
+                ))
+                .into_response()
+            }
+            Err(err) => {
+                observer.fail(&err);
+                err.into_response()
+            }
+        },
+    };
+    if let Ok(value) = HeaderValue::from_str(&id) {
+        response.headers_mut().insert(REQUEST_ID, value);
+    }
+    response
+}
+
+/// Everything before the engine's first event: content type, body, parse,
+/// readiness, validation and queueing. Errors here are plain HTTP errors
+/// even for event-stream requests, since no stream has started.
+async fn prepare(
+    app: &AppState,
+    headers: &HeaderMap,
+    body: Result<Bytes, BytesRejection>,
+    observer: &RequestObserver,
+) -> Result<Submitted, ApiError> {
+    check_content_type(headers)?;
+    let bytes = body.map_err(|rejection| {
+        if rejection.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::PayloadTooLarge {
+                limit: app.config.body_limit,
+            }
+        } else {
+            ApiError::Invalid {
+                field: None,
+                message: format!("could not read the request body: {}", rejection.body_text()),
+            }
+        }
+    })?;
+    let body = validate::parse_json(&bytes)?;
+    observer.describe(&body);
+    let engine = app.engine()?;
+    let deadline = Deadline::after(app.config.request_timeout);
+    pipeline::submit(engine, body, deadline).await
+}
+
+fn check_content_type(headers: &HeaderMap) -> Result<(), ApiError> {
+    let given = headers
+        .get(header::CONTENT_TYPE)
+        .map(|v| v.to_str().unwrap_or("(not text)"));
+    let essence = given
+        .and_then(|v| v.split(';').next())
+        .map(|v| v.trim().to_ascii_lowercase());
+    match essence.as_deref() {
+        Some("application/json") => Ok(()),
+        Some(other) if other.starts_with("application/") && other.ends_with("+json") => Ok(()),
+        _ => Err(ApiError::UnsupportedMediaType {
+            message: format!(
+                "Content-Type must be application/json, got {}",
+                given.unwrap_or("none")
+            ),
+        }),
+    }
+}
+
+fn wants_event_stream(headers: &HeaderMap) -> bool {
+    headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .any(|v| v.to_ascii_lowercase().contains("text/event-stream"))
+}
+
+/// `event: stage` per stage of each sample, then `event: done` with the same
+/// body the JSON response has, or `event: error` with the error body.
+fn event_stream(mut job: Submitted, mut observer: RequestObserver) -> Response {
+    let span = observer.span().clone();
+    let events = async_stream::stream! {
+        loop {
+            match job.next().instrument(span.clone()).await {
+                Ok(Progress::Stage(update)) => yield Ok(json_event("stage", &StageEvent::from(update))),
+                Ok(Progress::Done(result)) => {
+                    let response = GenerateResponse::new(result, job.fps, job.frames, job.want_joints);
+                    observer.succeed();
+                    yield Ok(json_event("done", &response));
+                    break;
+                }
+                Err(err) => {
+                    observer.fail(&err);
+                    yield Ok(json_event("error", &err.body()));
+                    break;
+                }
+            }
+        }
+    };
+    sse_response(events)
+}
+
+fn sse_response<S>(events: S) -> Response
+where
+    S: Stream<Item = Result<Event, Infallible>> + Send + 'static,
+{
+    let mut response = Sse::new(events)
+        .keep_alive(KeepAlive::default())
+        .into_response();
+    // Proxies such as nginx would otherwise hold events back.
+    response
+        .headers_mut()
+        .insert("x-accel-buffering", HeaderValue::from_static("no"));
+    response
+}
+
+fn json_event<T: serde::Serialize>(name: &str, data: &T) -> Event {
+    Event::default()
+        .event(name)
+        .json_data(data)
+        .unwrap_or_else(|e| {
+            Event::default().event("error").data(format!(
+            r#"{{"error":"could not encode the {name} event: {}","type":"internal","field":null}}"#,
+            e.to_string().replace(['"', '\\', '\n'], " ")
+        ))
+        })
+}
+
+async fn model(State(app): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    Json(app.model_info.clone())
+}
+
+async fn openapi(State(app): State<Arc<AppState>>) -> Json<serde_json::Value> {
+    Json(app.openapi.clone())
+}
+
+async fn healthz() -> Json<serde_json::Value> {
+    Json(serde_json::json!({"status": "ok"}))
+}
+
+async fn readyz(State(app): State<Arc<AppState>>) -> Response {
+    match app.engine() {
+        Ok(_) => Json(serde_json::json!({"status": "ready"})).into_response(),
+        Err(err) => (
+            StatusCode::SERVICE_UNAVAILABLE,
+            Json(serde_json::json!({"status": err.kind(), "reason": err.to_string()})),
+        )
+            .into_response(),
+    }
+}
+
+async fn metrics() -> impl IntoResponse {
+    (
+        [(
+            header::CONTENT_TYPE,
+            HeaderValue::from_static("text/plain; version=0.0.4; charset=utf-8"),
+        )],
+        METRICS.render(),
+    )
+}
+
+async fn not_found() -> ApiError {
+    ApiError::NotFound {
+        message: "no such route; see /openapi.json".into(),
+    }
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn content_types() {
+        let with = |v: &'static str| {
+            let mut h = HeaderMap::new();
+            h.insert(header::CONTENT_TYPE, HeaderValue::from_static(v));
+            check_content_type(&h)
+        };
+        assert!(with("application/json").is_ok());
+        assert!(with("Application/JSON; charset=utf-8").is_ok());
+        assert!(with("application/merge-patch+json").is_ok());
+        assert_eq!(
+            with("text/plain").unwrap_err().kind(),
+            "unsupported_media_type"
+        );
+        assert!(check_content_type(&HeaderMap::new()).is_err());
+    }
+
+    #[test]
+    fn event_stream_is_asked_for() {
+        let mut h = HeaderMap::new();
+        assert!(!wants_event_stream(&h));
+        h.insert(
+            header::ACCEPT,
+            HeaderValue::from_static("application/json, text/event-stream"),
+        );
+        assert!(wants_event_stream(&h));
+    }
+}

@@ -1,0 +1,368 @@
+//! The OpenAPI 3.1 document served at `/openapi.json`. It is written by hand
+//! from the same constants the validator uses, and built per bundle, so the
+//! limits it states (frames, tokens) are the ones this server enforces.
+
+use super::error::ERROR_KINDS;
+use super::validate::{
+    FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE, MAX_JOINT_SPREAD, SAMPLES, STAGES, STEPS,
+};
+use super::ApiConfig;
+use crate::bundle::Bundle;
+use serde_json::{json, Value};
+
+pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
+    let m = &bundle.manifest;
+    let (min_frames, max_frames) = (m.motion.min_frames, m.motion.max_frames);
+    let max_tokens = m.text_encoder.max_tokens;
+    let feature_dim = m.motion.feature_dim;
+    let d = &m.defaults;
+
+    let error_response = |description: &str| {
+        json!({
+            "description": description,
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
+        })
+    };
+    let number_array = |len: usize| json!({"type": "array", "items": {"type": "number"}, "minItems": len, "maxItems": len});
+
+    let mut doc = json!({
+        "openapi": "3.1.0",
+        "info": {
+            "title": "PMG motion generation",
+            "version": env!("CARGO_PKG_VERSION"),
+            "description": format!(
+                "Progressive Motion Generation: text plus optional keyframes to 3D human motion \
+                 (model {}). Poses are {JOINTS} joints (HumanML3D order) x (x, y, z) in metres, +Y up. \
+                 Every error is the Error object, naming the field and the rule. The same service is \
+                 offered over gRPC as pmg.v1.MotionGenerator (proto/pmg/v1/pmg.proto).",
+                m.model_id
+            ),
+            "license": {"name": "MIT", "identifier": "MIT"},
+        },
+        "paths": {
+            "/v1/generate": {
+                "post": {
+                    "operationId": "generate",
+                    "summary": "Generate motion",
+                    "description": "Generates `samples` motions. With `Accept: text/event-stream` the answer is a \
+                        stream of Server-Sent Events: one `stage` event (data: StageEvent) per stage of each \
+                        sample as it finishes, then one `done` event (data: GenerateResponse, the same as the \
+                        JSON answer), or an `error` event (data: Error) if generation fails after the stream \
+                        started. Errors found before generation starts are plain HTTP errors in both modes. \
+                        The `x-request-id` header is echoed (or assigned).",
+                    "parameters": [{
+                        "name": "x-request-id", "in": "header", "required": false,
+                        "description": "Request id for logs (1 to 128 visible ASCII characters); assigned when absent.",
+                        "schema": {"type": "string", "maxLength": 128}
+                    }],
+                    "requestBody": {
+                        "required": true,
+                        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/GenerateRequest"}}}
+                    },
+                    "responses": {
+                        "200": {
+                            "description": "The generated motion, or (text/event-stream) the events described above.",
+                            "content": {
+                                "application/json": {"schema": {"$ref": "#/components/schemas/GenerateResponse"}},
+                                "text/event-stream": {
+                                    "schema": {"type": "string", "description": "SSE: `event: stage` (StageEvent) repeated, then `event: done` (GenerateResponse) or `event: error` (Error)."}
+                                }
+                            }
+                        },
+                        "400": error_response("A value breaks a rule (type `invalid_request`), or the body is not JSON (type `malformed_json`)."),
+                        "413": error_response(&format!("The body is larger than {} bytes (type `payload_too_large`).", config.body_limit)),
+                        "415": error_response("Content-Type is not application/json (type `unsupported_media_type`)."),
+                        "422": error_response("JSON of the wrong shape: a wrong type, a missing or an unknown field (type `schema_mismatch`)."),
+                        "429": {
+                            "description": "The generation queue is full (type `overloaded`); retry after Retry-After seconds.",
+                            "headers": {"Retry-After": {"schema": {"type": "integer"}, "description": "Seconds to wait."}},
+                            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
+                        },
+                        "500": error_response("Generation failed (type `internal`)."),
+                        "503": error_response("The model is still loading (type `not_ready`) or the server is shutting down (type `shutting_down`)."),
+                        "504": error_response(&format!(
+                            "The request did not finish within {} ms (type `deadline_exceeded`).",
+                            config.request_timeout.as_millis()
+                        )),
+                    }
+                }
+            },
+            "/v1/model": {
+                "get": {
+                    "operationId": "model",
+                    "summary": "The model and the limits this server enforces",
+                    "responses": {"200": {
+                        "description": "Model summary.",
+                        "content": {"application/json": {"schema": {"$ref": "#/components/schemas/ModelInfo"}}}
+                    }}
+                }
+            },
+            "/healthz": {
+                "get": {
+                    "operationId": "healthz",
+                    "summary": "Liveness: the process serves HTTP",
+                    "responses": {"200": {
+                        "description": "Alive.",
+                        "content": {"application/json": {"schema": {
+                            "type": "object", "required": ["status"],
+                            "properties": {"status": {"const": "ok"}}
+                        }}}
+                    }}
+                }
+            },
+            "/readyz": {
+                "get": {
+                    "operationId": "readyz",
+                    "summary": "Readiness: the engine has started and the server is not shutting down",
+                    "responses": {
+                        "200": {
+                            "description": "Ready.",
+                            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Readiness"}}}
+                        },
+                        "503": {
+                            "description": "Not ready (status `not_ready` or `shutting_down`).",
+                            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Readiness"}}}
+                        }
+                    }
+                }
+            },
+            "/metrics": {
+                "get": {
+                    "operationId": "metrics",
+                    "summary": "Prometheus metrics (text exposition format 0.0.4)",
+                    "responses": {"200": {
+                        "description": "Metrics.",
+                        "content": {"text/plain": {"schema": {"type": "string"}}}
+                    }}
+                }
+            },
+            "/openapi.json": {
+                "get": {
+                    "operationId": "openapi",
+                    "summary": "This document",
+                    "responses": {"200": {"description": "OpenAPI 3.1 document.", "content": {"application/json": {}}}}
+                }
+            }
+        }
+    });
+
+    let mut schemas = serde_json::Map::new();
+    schemas.insert("GenerateRequest".into(), json!({
+                "type": "object",
+                "additionalProperties": false,
+                "required": ["text", "frames"],
+                "properties": {
+                    "text": {
+                        "type": "string", "minLength": 1,
+                        "description": format!("Prompt. Must not be empty after trimming whitespace, and must be at most {max_tokens} tokens of the model's tokenizer (special tokens included); longer texts are refused with the token count, never truncated.")
+                    },
+                    "frames": {
+                        "type": "integer", "minimum": min_frames, "maximum": max_frames,
+                        "description": format!("Motion length in frames ({} fps).", m.motion.fps)
+                    },
+                    "keyframes": {
+                        "type": ["array", "null"], "maxItems": max_frames,
+                        "items": {"$ref": "#/components/schemas/Keyframe"},
+                        "description": "Poses the motion must pass through. Frames must be unique."
+                    },
+                    "stages": {
+                        "type": ["integer", "null"], "minimum": STAGES.start(), "maximum": STAGES.end(), "default": d.stages,
+                        "description": "Number of progressive stages K (frames far from keyframes come in later stages). Fewer stages run when the keyframes leave fewer distance levels."
+                    },
+                    "steps": {
+                        "type": ["integer", "null"], "minimum": STEPS.start(), "maximum": STEPS.end(), "default": d.steps,
+                        "description": "Denoising (UniPC) steps per stage."
+                    },
+                    "guidance": {
+                        "type": ["number", "null"], "minimum": GUIDANCE.start(), "maximum": GUIDANCE.end(), "default": d.guidance,
+                        "description": "Classifier-free guidance scale."
+                    },
+                    "seed": {
+                        "type": ["integer", "null"], "minimum": 0, "maximum": u64::MAX, "format": "uint64",
+                        "description": "Noise seed (sample i uses seed + i). Random when absent; the response reports it."
+                    },
+                    "samples": {
+                        "type": ["integer", "null"], "minimum": SAMPLES.start(), "maximum": SAMPLES.end(), "default": 1,
+                        "description": "Independent motions to generate."
+                    },
+                    "formats": {
+                        "type": ["array", "null"], "minItems": 1, "uniqueItems": true,
+                        "items": {"type": "string", "enum": FORMATS},
+                        "default": ["joints"],
+                        "description": "Outputs per sample: `joints` (world-space positions) and/or `features` (the model's de-normalized per-frame features)."
+                    }
+                }
+            }));
+    schemas.insert("Keyframe".into(), json!({
+                "type": "object",
+                "additionalProperties": false,
+                "required": ["frame", "joints"],
+                "properties": {
+                    "frame": {"type": "integer", "minimum": 0, "description": "0-based frame index, below `frames`."},
+                    "joints": {"$ref": "#/components/schemas/KeyframePose"}
+                }
+            }));
+    schemas.insert("KeyframePose".into(), json!({
+                "type": "array", "minItems": JOINTS, "maxItems": JOINTS,
+                "items": {
+                    "type": "array", "minItems": 3, "maxItems": 3,
+                    "items": {"type": "number", "minimum": -MAX_ABS_COORDINATE, "maximum": MAX_ABS_COORDINATE}
+                },
+                "description": format!(
+                    "{JOINTS} joints x (x, y, z), metres, world space. Coordinates are finite with |value| <= {MAX_ABS_COORDINATE}; \
+                     every joint is within {MAX_JOINT_SPREAD} m of the root (joint 0); and the hips and shoulders give a facing \
+                     direction ((joint 2 - joint 1) + (joint 17 - joint 16) is not vertical or zero)."
+                )
+            }));
+    schemas.insert(
+        "Pose".into(),
+        json!({
+            "type": "array", "minItems": JOINTS, "maxItems": JOINTS,
+            "items": number_array(3),
+            "description": format!("{JOINTS} joints x (x, y, z), metres, world space.")
+        }),
+    );
+    schemas.insert("GenerateResponse".into(), json!({
+                "type": "object",
+                "required": ["model_id", "fps", "frames", "seed", "samples", "timings"],
+                "properties": {
+                    "model_id": {"type": "string"},
+                    "fps": {"type": "number"},
+                    "frames": {"type": "integer"},
+                    "seed": {"type": "integer", "format": "uint64", "description": "The seed used; sample i used seed + i."},
+                    "samples": {"type": "array", "items": {"$ref": "#/components/schemas/Sample"}},
+                    "timings": {"$ref": "#/components/schemas/Timings"}
+                }
+            }));
+    schemas.insert("Sample".into(), json!({
+                "type": "object",
+                "required": ["stages", "keyframes"],
+                "properties": {
+                    "joints": {
+                        "type": "array", "items": {"$ref": "#/components/schemas/Pose"},
+                        "description": "One pose per frame; present when `formats` includes `joints`."
+                    },
+                    "stages": {"type": "array", "items": {"$ref": "#/components/schemas/StageFrames"}, "description": "Which frames each stage produced, in stage order."},
+                    "keyframes": {"type": "array", "items": {"$ref": "#/components/schemas/KeyframeReport"}},
+                    "features": {
+                        "type": "array", "items": number_array(feature_dim),
+                        "description": format!("One {feature_dim}-value feature row per frame; present when `formats` includes `features`.")
+                    }
+                }
+            }));
+    schemas.insert(
+        "StageFrames".into(),
+        json!({
+            "type": "object", "required": ["stage", "frames"],
+            "properties": {
+                "stage": {"type": "integer", "minimum": 1},
+                "frames": {"type": "array", "items": {"type": "integer", "minimum": 0}}
+            }
+        }),
+    );
+    schemas.insert("KeyframeReport".into(), json!({
+                "type": "object", "required": ["frame", "max_joint_error"],
+                "properties": {
+                    "frame": {"type": "integer", "minimum": 0},
+                    "max_joint_error": {"type": "number", "description": "Largest distance (m) between a requested joint and the generated one at that frame."}
+                }
+            }));
+    schemas.insert("Timings".into(), json!({
+                "type": "object", "required": ["queue_ms", "text_ms", "stage_ms", "total_ms"],
+                "properties": {
+                    "queue_ms": {"type": "number"},
+                    "text_ms": {"type": "number"},
+                    "stage_ms": {"type": "array", "items": {"type": "number"}, "description": "Per stage, summed over samples."},
+                    "total_ms": {"type": "number"}
+                }
+            }));
+    schemas.insert("StageEvent".into(), json!({
+                "type": "object", "required": ["sample", "stage", "stages", "frames", "joints"],
+                "description": "Data of an SSE `stage` event: the frames one stage of one sample produced.",
+                "properties": {
+                    "sample": {"type": "integer", "minimum": 0},
+                    "stage": {"type": "integer", "minimum": 1},
+                    "stages": {"type": "integer", "minimum": 1},
+                    "frames": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                    "joints": {"type": "array", "items": {"$ref": "#/components/schemas/Pose"}, "description": "One pose per entry of `frames`."}
+                }
+            }));
+    schemas.insert("Error".into(), json!({
+                "type": "object", "required": ["error", "type", "field"],
+                "properties": {
+                    "error": {"type": "string", "description": "What is wrong, naming the rule."},
+                    "type": {"type": "string", "enum": ERROR_KINDS},
+                    "field": {"type": ["string", "null"], "description": "The request field, as a path such as `keyframes[2].joints[5]`, or null."}
+                }
+            }));
+    schemas.insert(
+        "Readiness".into(),
+        json!({
+            "type": "object", "required": ["status"],
+            "properties": {
+                "status": {"type": "string", "enum": ["ready", "not_ready", "shutting_down"]},
+                "reason": {"type": "string"}
+            }
+        }),
+    );
+    schemas.insert("ModelInfo".into(), json!({
+                "type": "object",
+                "required": ["model_id", "description", "motion", "defaults", "limits", "text_encoder", "data"],
+                "properties": {
+                    "model_id": {"type": "string"},
+                    "description": {"type": "string"},
+                    "motion": {
+                        "type": "object",
+                        "properties": {
+                            "fps": {"type": "number"}, "joints": {"type": "integer"}, "feature_dim": {"type": "integer"},
+                            "min_frames": {"type": "integer"}, "max_frames": {"type": "integer"}
+                        }
+                    },
+                    "defaults": {
+                        "type": "object",
+                        "properties": {
+                            "stages": {"type": "integer"}, "steps": {"type": "integer"}, "guidance": {"type": "number"},
+                            "samples": {"type": "integer"}, "formats": {"type": "array", "items": {"type": "string"}}
+                        }
+                    },
+                    "limits": {
+                        "type": "object",
+                        "description": "The rules of GenerateRequest, as numbers.",
+                        "properties": {
+                            "frames": {"$ref": "#/components/schemas/Range"},
+                            "max_tokens": {"type": "integer"},
+                            "stages": {"$ref": "#/components/schemas/Range"},
+                            "steps": {"$ref": "#/components/schemas/Range"},
+                            "guidance": {"$ref": "#/components/schemas/Range"},
+                            "samples": {"$ref": "#/components/schemas/Range"},
+                            "formats": {"type": "array", "items": {"type": "string"}},
+                            "max_abs_coordinate_m": {"type": "number"},
+                            "max_joint_spread_m": {"type": "number"},
+                            "body_limit_bytes": {"type": "integer"},
+                            "request_timeout_ms": {"type": "integer"},
+                            "queue_capacity": {"type": "integer"}
+                        }
+                    },
+                    "text_encoder": {
+                        "type": "object",
+                        "properties": {"kind": {"type": "string"}, "max_tokens": {"type": "integer"}, "dim": {"type": "integer"}}
+                    },
+                    "data": {
+                        "type": "object",
+                        "description": "The training data's name, license and attribution.",
+                        "required": ["name", "license", "attribution"],
+                        "properties": {"name": {"type": "string"}, "license": {"type": "string"}, "attribution": {"type": "string"}}
+                    }
+                }
+            }));
+    schemas.insert(
+        "Range".into(),
+        json!({
+            "type": "object", "required": ["min", "max"],
+            "properties": {"min": {"type": "number"}, "max": {"type": "number"}},
+            "description": "Inclusive bounds."
+        }),
+    );
+    doc["components"] = json!({ "schemas": schemas });
+    doc
+}

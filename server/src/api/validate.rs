@@ -1,0 +1,806 @@
+//! Request parsing and validation: turns what a client sent (JSON over HTTP,
+//! protobuf over gRPC, flags in the CLI) into a `job::GenerateRequest` the
+//! engine can trust, or an `ApiError` naming the field and the rule.
+//!
+//! Every transport builds a `GenerateBody` and calls `validate`, so the rules
+//! and their messages are the same everywhere.
+
+use super::error::ApiError;
+use crate::bundle::{Bundle, TokenizeError};
+use crate::job::{GenerateRequest, Keyframe, Pose};
+use crate::motion;
+use serde::Deserialize;
+use std::ops::RangeInclusive;
+
+/// Joints per pose (HumanML3D order).
+pub const JOINTS: usize = 22;
+pub const STAGES: RangeInclusive<i64> = 1..=8;
+pub const STEPS: RangeInclusive<i64> = 1..=50;
+pub const GUIDANCE: RangeInclusive<f64> = 0.0..=10.0;
+pub const SAMPLES: RangeInclusive<i64> = 1..=8;
+/// Largest |coordinate| of a keyframe joint, metres. Far beyond any capture
+/// volume; it only keeps absurd numbers out of the float math.
+pub const MAX_ABS_COORDINATE: f64 = 1000.0;
+/// Largest distance of any joint from the root (joint 0) within one pose,
+/// metres. A human body spans about 2 m; 5 m leaves room for odd rigs but
+/// rejects poses that are not a body.
+pub const MAX_JOINT_SPREAD: f64 = 5.0;
+/// The output formats a request may ask for.
+pub const FORMATS: [&str; 2] = ["joints", "features"];
+
+/// The request as sent. Integers are signed and wide so that out-of-range
+/// values (a negative frame, say) get the range rule's message instead of a
+/// serde type error.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GenerateBody {
+    pub text: String,
+    pub frames: i64,
+    #[serde(default)]
+    pub keyframes: Option<Vec<KeyframeBody>>,
+    #[serde(default)]
+    pub stages: Option<i64>,
+    #[serde(default)]
+    pub steps: Option<i64>,
+    #[serde(default)]
+    pub guidance: Option<f64>,
+    #[serde(default)]
+    pub seed: Option<u64>,
+    #[serde(default)]
+    pub samples: Option<i64>,
+    #[serde(default)]
+    pub formats: Option<Vec<String>>,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct KeyframeBody {
+    pub frame: i64,
+    /// Rows of coordinates; the shape is checked by `validate` so that a
+    /// wrong count gets a message with the expected shape.
+    pub joints: Vec<Vec<f64>>,
+}
+
+/// What the model allows, from the bundle manifest.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Limits {
+    pub min_frames: usize,
+    pub max_frames: usize,
+    pub max_tokens: usize,
+    pub default_stages: usize,
+    pub default_steps: usize,
+    pub default_guidance: f32,
+}
+
+impl Limits {
+    pub fn of(bundle: &Bundle) -> Limits {
+        let m = &bundle.manifest;
+        Limits {
+            min_frames: m.motion.min_frames,
+            max_frames: m.motion.max_frames,
+            max_tokens: m.text_encoder.max_tokens,
+            default_stages: m.defaults.stages,
+            default_steps: m.defaults.steps,
+            default_guidance: m.defaults.guidance,
+        }
+    }
+}
+
+/// Why a text was refused by the tokenizer step of `validate`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum TextError {
+    /// More tokens than the text encoder takes; `tokens` is the full count.
+    TooLong {
+        tokens: usize,
+    },
+    Other(String),
+}
+
+/// The tokenizer `validate` needs, from a bundle. The bundle refuses long texts
+/// itself; its error carries the count, which the message reports.
+pub fn bundle_tokenizer(bundle: &Bundle) -> impl FnOnce(&str) -> Result<Vec<i64>, TextError> + '_ {
+    move |text| {
+        bundle.tokenize(text).map_err(|e| match e {
+            TokenizeError::TooLong { tokens, .. } => TextError::TooLong { tokens },
+            other => TextError::Other(other.to_string()),
+        })
+    }
+}
+
+/// A request that passed every rule.
+#[derive(Debug, Clone)]
+pub struct Validated {
+    pub request: GenerateRequest,
+    /// Whether the client asked for joints (the engine always computes them).
+    pub want_joints: bool,
+}
+
+/// Parses a JSON body. Syntax errors are `MalformedJson` (400); wrong types,
+/// missing and unknown fields are `Schema` (422) and name the field.
+pub fn parse_json(bytes: &[u8]) -> Result<GenerateBody, ApiError> {
+    let value: serde_json::Value =
+        serde_json::from_slice(bytes).map_err(|e| ApiError::MalformedJson {
+            message: format!("malformed JSON: {e}"),
+        })?;
+    require_objects(&value)?;
+    serde_path_to_error::deserialize(value).map_err(json_error)
+}
+
+/// serde's derived structs also accept a JSON array of the field values in
+/// order; the API documents objects only, so anything else is refused here.
+fn require_objects(value: &serde_json::Value) -> Result<(), ApiError> {
+    let not_object = |field: Option<String>, what: &str| ApiError::Schema {
+        message: format!(
+            "{} must be a JSON object, got {what}",
+            field.as_deref().unwrap_or("the request body")
+        ),
+        field,
+    };
+    let Some(root) = value.as_object() else {
+        return Err(not_object(None, kind_of(value)));
+    };
+    if let Some(serde_json::Value::Array(keyframes)) = root.get("keyframes") {
+        for (i, kf) in keyframes.iter().enumerate() {
+            if !kf.is_object() {
+                return Err(not_object(Some(format!("keyframes[{i}]")), kind_of(kf)));
+            }
+        }
+    }
+    Ok(())
+}
+
+fn kind_of(value: &serde_json::Value) -> &'static str {
+    match value {
+        serde_json::Value::Null => "null",
+        serde_json::Value::Bool(_) => "a boolean",
+        serde_json::Value::Number(_) => "a number",
+        serde_json::Value::String(_) => "a string",
+        serde_json::Value::Array(_) => "an array",
+        serde_json::Value::Object(_) => "an object",
+    }
+}
+
+fn json_error(err: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
+    let path = err.path().to_string();
+    let inner = err.into_inner();
+    match inner.classify() {
+        serde_json::error::Category::Data => {
+            let text = inner.to_string();
+            let missing = text.starts_with("missing field");
+            let unknown = text.starts_with("unknown field");
+            // serde names a missing field inside its message ("missing field
+            // `frames`") while the path is the enclosing object, so join the
+            // two; for an unknown field the path already ends with its key.
+            let field = match (path.as_str(), backticked(&text)) {
+                (".", Some(name)) if missing || unknown => Some(name.to_owned()),
+                (parent, Some(name)) if missing => Some(format!("{parent}.{name}")),
+                (".", _) => None,
+                (at, _) => Some(at.to_owned()),
+            };
+            let message = match &field {
+                Some(f) if !missing && !unknown => format!("{f}: {text}"),
+                _ => text,
+            };
+            ApiError::Schema { field, message }
+        }
+        _ => ApiError::MalformedJson {
+            message: format!("malformed JSON: {inner}"),
+        },
+    }
+}
+
+/// The first `quoted` name in a serde message.
+fn backticked(text: &str) -> Option<&str> {
+    let start = text.find('`')? + 1;
+    let len = text[start..].find('`')?;
+    Some(&text[start..start + len])
+}
+
+/// Checks every rule, tokenizes the text, and builds the engine's request.
+/// A missing seed becomes a random one, reported back in the response.
+pub fn validate<T>(body: GenerateBody, limits: &Limits, tokenize: T) -> Result<Validated, ApiError>
+where
+    T: FnOnce(&str) -> Result<Vec<i64>, TextError>,
+{
+    let text = body.text.trim();
+    if text.is_empty() {
+        return Err(ApiError::invalid(
+            "text",
+            "text must not be empty (after trimming whitespace)",
+        ));
+    }
+    let too_long = |tokens: usize| {
+        ApiError::invalid(
+            "text",
+            format!(
+                "text is {tokens} tokens long (special tokens included); the text encoder takes at most {} (max_tokens), and texts are never truncated",
+                limits.max_tokens
+            ),
+        )
+    };
+    let token_ids = match tokenize(text) {
+        Ok(ids) if ids.len() > limits.max_tokens => return Err(too_long(ids.len())),
+        Ok(ids) => ids,
+        Err(TextError::TooLong { tokens }) => return Err(too_long(tokens)),
+        Err(TextError::Other(e)) => {
+            return Err(ApiError::invalid(
+                "text",
+                format!("text could not be tokenized: {e}"),
+            ))
+        }
+    };
+
+    let frame_range = limits.min_frames as i64..=limits.max_frames as i64;
+    if !frame_range.contains(&body.frames) {
+        return Err(ApiError::invalid(
+            "frames",
+            format!(
+                "frames must be in {}..={} (the model's min_frames..=max_frames), got {}",
+                limits.min_frames, limits.max_frames, body.frames
+            ),
+        ));
+    }
+    let frames = body.frames as usize;
+
+    let keyframes = keyframes(body.keyframes.unwrap_or_default(), frames)?;
+
+    let stages = in_range("stages", body.stages, STAGES, limits.default_stages)?;
+    let steps = in_range("steps", body.steps, STEPS, limits.default_steps)?;
+    let samples = in_range("samples", body.samples, SAMPLES, 1)?;
+    let guidance = match body.guidance {
+        None => limits.default_guidance,
+        Some(g) if g.is_finite() && GUIDANCE.contains(&g) => g as f32,
+        Some(g) => {
+            return Err(ApiError::invalid(
+                "guidance",
+                format!(
+                    "guidance must be a number in {}..={}, got {g}",
+                    GUIDANCE.start(),
+                    GUIDANCE.end()
+                ),
+            ))
+        }
+    };
+    let (want_joints, want_features) = formats(body.formats)?;
+
+    Ok(Validated {
+        request: GenerateRequest {
+            text: text.to_owned(),
+            token_ids,
+            frames,
+            keyframes,
+            stages,
+            steps,
+            guidance,
+            seed: body.seed.unwrap_or_else(random_seed),
+            samples,
+            want_features,
+        },
+        want_joints,
+    })
+}
+
+fn in_range(
+    field: &str,
+    value: Option<i64>,
+    range: RangeInclusive<i64>,
+    default: usize,
+) -> Result<usize, ApiError> {
+    match value {
+        None => Ok(default),
+        Some(v) if range.contains(&v) => Ok(v as usize),
+        Some(v) => Err(ApiError::invalid(
+            field,
+            format!(
+                "{field} must be in {}..={}, got {v}",
+                range.start(),
+                range.end()
+            ),
+        )),
+    }
+}
+
+fn keyframes(given: Vec<KeyframeBody>, frames: usize) -> Result<Vec<Keyframe>, ApiError> {
+    let mut out: Vec<(usize, Keyframe)> = Vec::with_capacity(given.len());
+    for (i, kf) in given.into_iter().enumerate() {
+        let field = format!("keyframes[{i}]");
+        if kf.frame < 0 || kf.frame >= frames as i64 {
+            return Err(ApiError::invalid(
+                format!("{field}.frame"),
+                format!(
+                    "{field}.frame must be in 0..{frames} (0-based, below frames), got {}",
+                    kf.frame
+                ),
+            ));
+        }
+        let frame = kf.frame as usize;
+        if let Some((j, _)) = out.iter().find(|(_, k)| k.frame == frame) {
+            return Err(ApiError::invalid(
+                format!("{field}.frame"),
+                format!("{field}.frame must be unique: frame {frame} is also keyframes[{j}]"),
+            ));
+        }
+        let joints = pose(&kf.joints, &format!("{field}.joints"))?;
+        out.push((i, Keyframe { frame, joints }));
+    }
+    let mut keyframes: Vec<Keyframe> = out.into_iter().map(|(_, k)| k).collect();
+    keyframes.sort_by_key(|k| k.frame);
+    Ok(keyframes)
+}
+
+/// Checks one pose: 22 x 3, finite, bounded, and body-sized.
+fn pose(rows: &[Vec<f64>], field: &str) -> Result<Pose, ApiError> {
+    if rows.len() != JOINTS {
+        return Err(ApiError::invalid(
+            field,
+            format!(
+                "{field} must have {JOINTS} joints (HumanML3D order) of 3 coordinates, got {} joints",
+                rows.len()
+            ),
+        ));
+    }
+    let mut pose: Pose = [[0.0; 3]; JOINTS];
+    for (j, row) in rows.iter().enumerate() {
+        let at = format!("{field}[{j}]");
+        if row.len() != 3 {
+            return Err(ApiError::invalid(
+                &at,
+                format!(
+                    "{at} must have 3 coordinates (x, y, z in metres), got {}",
+                    row.len()
+                ),
+            ));
+        }
+        for (c, &v) in row.iter().enumerate() {
+            if !v.is_finite() {
+                return Err(ApiError::invalid(
+                    &at,
+                    format!("{at} coordinates must be finite numbers, got {v} at index {c}"),
+                ));
+            }
+            if v.abs() > MAX_ABS_COORDINATE {
+                return Err(ApiError::invalid(
+                    &at,
+                    format!(
+                        "{at} coordinates must satisfy |value| <= {MAX_ABS_COORDINATE} m, got {v}"
+                    ),
+                ));
+            }
+            pose[j][c] = v as f32;
+        }
+    }
+    let root = &rows[0];
+    for (j, row) in rows.iter().enumerate().skip(1) {
+        let d =
+            ((row[0] - root[0]).powi(2) + (row[1] - root[1]).powi(2) + (row[2] - root[2]).powi(2))
+                .sqrt();
+        if d > MAX_JOINT_SPREAD {
+            return Err(ApiError::invalid(
+                field,
+                format!(
+                    "{field} joint spread: every joint must be within {MAX_JOINT_SPREAD} m of the root (joint 0), but joint {j} is {d:.2} m away"
+                ),
+            ));
+        }
+    }
+    if !motion::facing_defined(&pose) {
+        return Err(ApiError::invalid(
+            field,
+            format!(
+                "{field} has no facing direction: (right hip - left hip) + (right shoulder - left shoulder), joints 2-1 + 17-16, must not be vertical or zero"
+            ),
+        ));
+    }
+    Ok(pose)
+}
+
+/// Returns (want_joints, want_features).
+fn formats(formats: Option<Vec<String>>) -> Result<(bool, bool), ApiError> {
+    let Some(formats) = formats else {
+        return Ok((true, false));
+    };
+    if formats.is_empty() {
+        return Err(ApiError::invalid(
+            "formats",
+            "formats must list at least one of \"joints\", \"features\" (omit it for joints only)",
+        ));
+    }
+    let (mut joints, mut features) = (false, false);
+    for (i, f) in formats.iter().enumerate() {
+        let seen = match f.as_str() {
+            "joints" => std::mem::replace(&mut joints, true),
+            "features" => std::mem::replace(&mut features, true),
+            other => {
+                return Err(ApiError::invalid(
+                    format!("formats[{i}]"),
+                    format!("formats[{i}] must be one of \"joints\", \"features\", got {other:?}"),
+                ))
+            }
+        };
+        if seen {
+            return Err(ApiError::invalid(
+                format!("formats[{i}]"),
+                format!("formats[{i}] must not repeat a format: {f:?} is listed twice"),
+            ));
+        }
+    }
+    Ok((joints, features))
+}
+
+/// A seed for requests that did not give one. Not cryptographic; it only
+/// needs to differ between requests. `RandomState` is keyed from the OS's
+/// randomness once per thread and advanced on every call.
+pub fn random_seed() -> u64 {
+    use std::hash::{BuildHasher, Hasher};
+    let mut hasher = std::collections::hash_map::RandomState::new().build_hasher();
+    hasher.write_u128(
+        std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map(|d| d.as_nanos())
+            .unwrap_or_default(),
+    );
+    hasher.finish()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> Limits {
+        Limits {
+            min_frames: 40,
+            max_frames: 196,
+            max_tokens: 8,
+            default_stages: 3,
+            default_steps: 10,
+            default_guidance: 3.0,
+        }
+    }
+
+    /// One token per word, plus two special tokens.
+    fn words(text: &str) -> Result<Vec<i64>, TextError> {
+        Ok((0..text.split_whitespace().count() as i64 + 2).collect())
+    }
+
+    fn standing() -> Vec<Vec<f64>> {
+        (0..JOINTS)
+            .map(|j| vec![0.1 * j as f64, 0.9, 0.0])
+            .collect()
+    }
+
+    fn body() -> GenerateBody {
+        GenerateBody {
+            text: "a person walks".into(),
+            frames: 60,
+            ..Default::default()
+        }
+    }
+
+    fn check(body: GenerateBody) -> Result<Validated, ApiError> {
+        validate(body, &limits(), words)
+    }
+
+    /// Asserts the error is a 400 on `field` whose message contains `rule`.
+    fn rejects(body: GenerateBody, field: &str, rule: &str) {
+        match check(body) {
+            Ok(_) => panic!("accepted; expected an error on {field}"),
+            Err(err) => {
+                assert_eq!(err.kind(), "invalid_request", "{err:?}");
+                assert_eq!(err.field(), Some(field), "{err:?}");
+                assert!(
+                    err.to_string().contains(rule),
+                    "message {:?} lacks {rule:?}",
+                    err.to_string()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn defaults_fill_in() {
+        let v = check(body()).unwrap();
+        let r = v.request;
+        assert_eq!((r.frames, r.stages, r.steps, r.samples), (60, 3, 10, 1));
+        assert_eq!(r.guidance, 3.0);
+        assert!(v.want_joints && !r.want_features);
+        assert_eq!(r.token_ids.len(), 5);
+        assert_eq!(r.text, "a person walks");
+    }
+
+    #[test]
+    fn keyframes_are_sorted() {
+        let mut b = body();
+        b.keyframes = Some(vec![
+            KeyframeBody {
+                frame: 30,
+                joints: standing(),
+            },
+            KeyframeBody {
+                frame: 5,
+                joints: standing(),
+            },
+        ]);
+        let r = check(b).unwrap().request;
+        assert_eq!(
+            r.keyframes.iter().map(|k| k.frame).collect::<Vec<_>>(),
+            [5, 30]
+        );
+        assert_eq!(r.keyframes[0].joints[3], [0.3f64 as f32, 0.9, 0.0]);
+    }
+
+    #[test]
+    fn text_rules() {
+        rejects(
+            GenerateBody {
+                text: "  \n".into(),
+                ..body()
+            },
+            "text",
+            "must not be empty",
+        );
+        rejects(
+            GenerateBody {
+                text: "one two three four five six seven".into(),
+                ..body()
+            },
+            "text",
+            "9 tokens long",
+        );
+        let refuse = |_: &str| Err(TextError::TooLong { tokens: 40 });
+        let err = validate(body(), &limits(), refuse).unwrap_err();
+        assert_eq!(err.field(), Some("text"));
+        assert!(err.to_string().contains("40 tokens long"), "{err}");
+    }
+
+    #[test]
+    fn frames_rule() {
+        rejects(
+            GenerateBody {
+                frames: 39,
+                ..body()
+            },
+            "frames",
+            "frames must be in 40..=196",
+        );
+        rejects(
+            GenerateBody {
+                frames: 197,
+                ..body()
+            },
+            "frames",
+            "got 197",
+        );
+        rejects(
+            GenerateBody {
+                frames: -1,
+                ..body()
+            },
+            "frames",
+            "40..=196",
+        );
+        assert!(check(GenerateBody {
+            frames: 40,
+            ..body()
+        })
+        .is_ok());
+        assert!(check(GenerateBody {
+            frames: 196,
+            ..body()
+        })
+        .is_ok());
+    }
+
+    #[test]
+    fn keyframe_rules() {
+        let with = |frame: i64, joints: Vec<Vec<f64>>| GenerateBody {
+            keyframes: Some(vec![KeyframeBody { frame, joints }]),
+            ..body()
+        };
+        rejects(
+            with(60, standing()),
+            "keyframes[0].frame",
+            "must be in 0..60",
+        );
+        rejects(
+            with(-3, standing()),
+            "keyframes[0].frame",
+            "must be in 0..60",
+        );
+        rejects(
+            with(0, standing()[..21].to_vec()),
+            "keyframes[0].joints",
+            "must have 22 joints",
+        );
+        let mut short = standing();
+        short[4].pop();
+        rejects(
+            with(0, short),
+            "keyframes[0].joints[4]",
+            "must have 3 coordinates",
+        );
+        let mut nan = standing();
+        nan[2][1] = f64::NAN;
+        rejects(with(0, nan), "keyframes[0].joints[2]", "must be finite");
+        let mut far = standing();
+        for row in &mut far {
+            row[0] += 2000.0;
+        }
+        rejects(with(0, far), "keyframes[0].joints[0]", "|value| <= 1000");
+        let mut spread = standing();
+        spread[15][1] = 7.0;
+        rejects(
+            with(0, spread),
+            "keyframes[0].joints",
+            "joint 15 is 6.28 m away",
+        );
+
+        let dup = GenerateBody {
+            keyframes: Some(vec![
+                KeyframeBody {
+                    frame: 7,
+                    joints: standing(),
+                },
+                KeyframeBody {
+                    frame: 7,
+                    joints: standing(),
+                },
+            ]),
+            ..body()
+        };
+        rejects(dup, "keyframes[1].frame", "must be unique");
+
+        // every joint on one vertical line: hips and shoulders give no facing
+        let column: Vec<Vec<f64>> = (0..JOINTS)
+            .map(|j| vec![0.0, 0.05 * j as f64, 0.0])
+            .collect();
+        rejects(
+            with(0, column),
+            "keyframes[0].joints",
+            "no facing direction",
+        );
+    }
+
+    #[test]
+    fn option_rules() {
+        rejects(
+            GenerateBody {
+                stages: Some(0),
+                ..body()
+            },
+            "stages",
+            "stages must be in 1..=8",
+        );
+        rejects(
+            GenerateBody {
+                stages: Some(9),
+                ..body()
+            },
+            "stages",
+            "1..=8, got 9",
+        );
+        rejects(
+            GenerateBody {
+                steps: Some(51),
+                ..body()
+            },
+            "steps",
+            "steps must be in 1..=50",
+        );
+        rejects(
+            GenerateBody {
+                samples: Some(0),
+                ..body()
+            },
+            "samples",
+            "samples must be in 1..=8",
+        );
+        rejects(
+            GenerateBody {
+                guidance: Some(10.5),
+                ..body()
+            },
+            "guidance",
+            "0..=10",
+        );
+        rejects(
+            GenerateBody {
+                guidance: Some(f64::NAN),
+                ..body()
+            },
+            "guidance",
+            "0..=10",
+        );
+        rejects(
+            GenerateBody {
+                guidance: Some(-0.1),
+                ..body()
+            },
+            "guidance",
+            "0..=10",
+        );
+        let v = check(GenerateBody {
+            stages: Some(8),
+            steps: Some(1),
+            guidance: Some(0.0),
+            seed: Some(7),
+            samples: Some(8),
+            ..body()
+        })
+        .unwrap();
+        assert_eq!(
+            (
+                v.request.stages,
+                v.request.steps,
+                v.request.samples,
+                v.request.seed
+            ),
+            (8, 1, 8, 7)
+        );
+    }
+
+    #[test]
+    fn format_rules() {
+        let f = |list: &[&str]| GenerateBody {
+            formats: Some(list.iter().map(|s| s.to_string()).collect()),
+            ..body()
+        };
+        rejects(f(&[]), "formats", "at least one");
+        rejects(f(&["joints", "bvh"]), "formats[1]", "must be one of");
+        rejects(f(&["joints", "joints"]), "formats[1]", "listed twice");
+        let v = check(f(&["features"])).unwrap();
+        assert!(!v.want_joints && v.request.want_features);
+    }
+
+    #[test]
+    fn json_errors_name_the_field() {
+        let schema = |json: &str, field: Option<&str>, rule: &str| {
+            let err = parse_json(json.as_bytes()).unwrap_err();
+            assert_eq!(err.kind(), "schema_mismatch", "{err:?}");
+            assert_eq!(err.field(), field, "{err:?}");
+            assert!(err.to_string().contains(rule), "{err}");
+        };
+        schema(r#"{"frames": 60}"#, Some("text"), "missing field `text`");
+        schema(
+            r#"{"text": "a", "frames": 60, "colour": 1}"#,
+            Some("colour"),
+            "unknown field `colour`",
+        );
+        schema(
+            r#"{"text": "a", "frames": "60"}"#,
+            Some("frames"),
+            "invalid type: string",
+        );
+        schema(
+            r#"{"text": "a", "frames": 60, "keyframes": [{"frame": 1.5, "joints": []}]}"#,
+            Some("keyframes[0].frame"),
+            "invalid type: floating point",
+        );
+        schema(
+            r#"{"text": "a", "frames": 60, "keyframes": [{"joints": []}]}"#,
+            Some("keyframes[0].frame"),
+            "missing field `frame`",
+        );
+        schema(r#"[1, 2]"#, None, "must be a JSON object, got an array");
+        schema(
+            r#"{"text": "a", "frames": 60, "keyframes": [[3, []]]}"#,
+            Some("keyframes[0]"),
+            "keyframes[0] must be a JSON object",
+        );
+
+        for bad in [
+            r#"{"text": "a", "#,
+            "not json",
+            r#"{"text": "a", "frames": 60} x"#,
+        ] {
+            let err = parse_json(bad.as_bytes()).unwrap_err();
+            assert_eq!(err.kind(), "malformed_json", "{bad}: {err:?}");
+            assert_eq!(err.field(), None);
+        }
+        assert!(parse_json(br#"{"text": "a", "frames": 60, "seed": null}"#).is_ok());
+    }
+
+    #[test]
+    fn random_seeds_differ() {
+        assert_ne!(random_seed(), random_seed());
+    }
+}

@@ -1,0 +1,458 @@
+//! The `pmg` command line: `pmg serve` runs the HTTP and gRPC servers,
+//! `pmg generate` runs one request in-process and writes the result. Every
+//! flag can also be set by a `PMG_...` environment variable.
+
+use crate::api::error::ApiError;
+use crate::api::types::GenerateResponse;
+use crate::api::validate::{self, Limits};
+use crate::api::{ApiConfig, Server, DEFAULT_BODY_LIMIT};
+use crate::bundle::{Bundle, LoadOptions};
+use crate::engine::{self, Engine, EngineConfig};
+use clap::{Args, Parser, Subcommand, ValueEnum};
+use std::net::{IpAddr, SocketAddr};
+use std::path::{Path, PathBuf};
+use std::process::ExitCode;
+use std::sync::Arc;
+use std::time::Duration;
+
+#[derive(Debug, Parser)]
+#[command(
+    name = "pmg",
+    version,
+    about = "PMG: text and keyframes to 3D human motion"
+)]
+pub struct Cli {
+    /// Log line format (logs go to stderr; RUST_LOG filters them).
+    #[arg(long, global = true, env = "PMG_LOG_FORMAT", value_enum, default_value_t = LogFormat::Text)]
+    pub log_format: LogFormat,
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    Text,
+    Json,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Serve the HTTP API and the gRPC service.
+    Serve(ServeArgs),
+    /// Generate one motion in-process and write it to a file.
+    Generate(GenerateArgs),
+}
+
+/// What both commands need to run the model.
+#[derive(Debug, Args)]
+pub struct ModelArgs {
+    /// The model bundle directory.
+    #[arg(long, env = "PMG_BUNDLE")]
+    pub bundle: PathBuf,
+    /// The ONNX Runtime shared library (default: ORT_DYLIB_PATH, else the system's).
+    #[arg(long, env = "PMG_ORT_DYLIB")]
+    pub ort_dylib: Option<PathBuf>,
+    /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default).
+    #[arg(long, env = "PMG_THREADS", default_value_t = 0)]
+    pub threads: usize,
+    /// Run the int8 variants of the graphs that have one.
+    #[arg(long, env = "PMG_INT8")]
+    pub int8: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// Address to listen on.
+    #[arg(long, env = "PMG_HOST", default_value = "0.0.0.0")]
+    pub host: IpAddr,
+    /// HTTP port (0: any free port).
+    #[arg(long, env = "PMG_PORT", default_value_t = 8080)]
+    pub port: u16,
+    /// gRPC port (0: any free port).
+    #[arg(long, env = "PMG_GRPC_PORT", default_value_t = 50051)]
+    pub grpc_port: u16,
+    /// Jobs that may wait for the engine; more get 429 / RESOURCE_EXHAUSTED.
+    #[arg(long, env = "PMG_QUEUE_CAPACITY", default_value_t = 64)]
+    pub queue_capacity: usize,
+    /// Jobs the engine steps together at most.
+    #[arg(long, env = "PMG_MAX_BATCH", default_value_t = 8)]
+    pub max_batch: usize,
+    /// Largest request body (HTTP) or message (gRPC), bytes.
+    #[arg(long, env = "PMG_BODY_LIMIT", default_value_t = DEFAULT_BODY_LIMIT)]
+    pub body_limit: usize,
+    /// Seconds one request may take, queue included (then 504 / DEADLINE_EXCEEDED).
+    #[arg(long, env = "PMG_REQUEST_TIMEOUT", default_value_t = 300)]
+    pub request_timeout: u64,
+    /// Seconds to wait for in-flight requests on SIGTERM / Ctrl-C.
+    #[arg(long, env = "PMG_DRAIN_TIMEOUT", default_value_t = 30)]
+    pub drain_timeout: u64,
+}
+
+#[derive(Debug, Args)]
+pub struct GenerateArgs {
+    #[command(flatten)]
+    pub model: ModelArgs,
+    /// What the motion shows.
+    #[arg(long, env = "PMG_TEXT")]
+    pub text: String,
+    /// Motion length in frames (default: 120, or the nearest length the bundle allows).
+    #[arg(long, env = "PMG_FRAMES")]
+    pub frames: Option<i64>,
+    /// JSON file of keyframes: an array of {"frame": N, "joints": [[x, y, z] x 22]}
+    /// (or an object with such a "keyframes" array).
+    #[arg(long, env = "PMG_KEYFRAMES")]
+    pub keyframes: Option<PathBuf>,
+    #[arg(long, env = "PMG_STAGES")]
+    pub stages: Option<i64>,
+    #[arg(long, env = "PMG_STEPS")]
+    pub steps: Option<i64>,
+    #[arg(long, env = "PMG_GUIDANCE")]
+    pub guidance: Option<f64>,
+    /// Noise seed (random when absent; the output reports it).
+    #[arg(long, env = "PMG_SEED")]
+    pub seed: Option<u64>,
+    /// Independent motions to generate.
+    #[arg(long, env = "PMG_SAMPLES")]
+    pub samples: Option<i64>,
+    /// Also return the per-frame features (JSON output only).
+    #[arg(long, env = "PMG_FEATURES")]
+    pub features: bool,
+    /// Output file: `.npy` writes joints as f32 [T, 22, 3] ([S, T, 22, 3] for
+    /// several samples); anything else the response JSON of POST /v1/generate.
+    #[arg(long, env = "PMG_OUT")]
+    pub out: PathBuf,
+}
+
+/// Why a command failed; `exit_code` tells a bad input (2) from a failure (1).
+#[derive(Debug, thiserror::Error)]
+pub enum CliError {
+    #[error("{err}{note}", err = .0, note = field_note(.0))]
+    Invalid(ApiError),
+    #[error("{0}")]
+    Failed(String),
+}
+
+fn field_note(err: &ApiError) -> String {
+    err.field()
+        .map(|f| format!(" [field: {f}]"))
+        .unwrap_or_default()
+}
+
+impl CliError {
+    pub fn exit_code(&self) -> ExitCode {
+        match self {
+            CliError::Invalid(_) => ExitCode::from(2),
+            CliError::Failed(_) => ExitCode::from(1),
+        }
+    }
+}
+
+fn failed(context: &str) -> impl FnOnce(String) -> CliError + '_ {
+    move |e| CliError::Failed(format!("{context}: {e}"))
+}
+
+fn load_bundle(model: &ModelArgs) -> Result<Bundle, CliError> {
+    let options = LoadOptions {
+        ort_dylib: model.ort_dylib.clone(),
+        ..LoadOptions::default()
+    };
+    Bundle::load_with(&model.bundle, &options).map_err(|e| {
+        CliError::Failed(format!(
+            "cannot load the bundle {}: {e}",
+            model.bundle.display()
+        ))
+    })
+}
+
+fn engine_config(model: &ModelArgs, queue_capacity: usize, max_batch: usize) -> EngineConfig {
+    EngineConfig {
+        ort_dylib: model.ort_dylib.clone(),
+        queue_capacity,
+        intra_threads: model.threads,
+        int8: model.int8,
+        max_batch,
+    }
+}
+
+/// `pmg serve`: bind first (liveness answers while the model loads), start
+/// the engine, serve until SIGTERM or Ctrl-C, then drain.
+pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
+    let bundle = Arc::new(load_bundle(&args.model)?);
+    tracing::info!(model_id = bundle.model_id(), dir = %args.model.bundle.display(), "bundle loaded");
+    let config = ApiConfig {
+        body_limit: args.body_limit,
+        request_timeout: Duration::from_secs(args.request_timeout),
+        queue_capacity: args.queue_capacity,
+    };
+    let server = Server::bind(
+        bundle.clone(),
+        SocketAddr::new(args.host, args.port),
+        SocketAddr::new(args.host, args.grpc_port),
+        config,
+    )
+    .await
+    .map_err(|e| CliError::Failed(e.to_string()))?;
+    let drain = Duration::from_secs(args.drain_timeout);
+
+    let cfg = engine_config(&args.model, args.queue_capacity, args.max_batch);
+    let starting = tokio::task::spawn_blocking(move || Engine::start(bundle, cfg));
+    tokio::select! {
+        started = starting => {
+            let engine = match started {
+                Ok(Ok(engine)) => engine,
+                Ok(Err(e)) => return stop_after(server, drain, format!("cannot start the engine: {e}")).await,
+                Err(e) => return stop_after(server, drain, format!("the engine start-up panicked: {e}")).await,
+            };
+            server.set_ready(engine).await.map_err(|e| CliError::Failed(e.to_string()))?;
+        }
+        _ = shutdown_signal() => {
+            tracing::info!("stopped while the engine was starting");
+            return server.stop(drain).await.map_err(|e| CliError::Failed(e.to_string()));
+        }
+    }
+
+    shutdown_signal().await;
+    tracing::info!(
+        drain_s = drain.as_secs(),
+        "shutting down: draining in-flight requests"
+    );
+    server
+        .stop(drain)
+        .await
+        .map_err(|e| CliError::Failed(e.to_string()))?;
+    tracing::info!("stopped");
+    Ok(())
+}
+
+async fn stop_after(server: Server, drain: Duration, message: String) -> Result<(), CliError> {
+    if let Err(e) = server.stop(drain).await {
+        tracing::warn!("while stopping: {e}");
+    }
+    Err(CliError::Failed(message))
+}
+
+/// Resolves on SIGTERM (what container runtimes send) or Ctrl-C.
+async fn shutdown_signal() {
+    let ctrl_c = async {
+        if tokio::signal::ctrl_c().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(_) => std::future::pending::<()>().await,
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {}
+        _ = term => {}
+    }
+}
+
+/// `pmg generate`: validate exactly as the server does, run the engine in
+/// this process, and write the output file. Blocking; call outside tokio.
+pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
+    let keyframes = match &args.keyframes {
+        Some(path) => Some(read_keyframes(path)?),
+        None => None,
+    };
+    let bundle = Arc::new(load_bundle(&args.model)?);
+    let limits = Limits::of(&bundle);
+    let frames = args
+        .frames
+        .unwrap_or_else(|| 120i64.clamp(limits.min_frames as i64, limits.max_frames as i64));
+
+    // Build the same JSON a client would send, so the keyframes file gets the
+    // server's parse errors (with field paths) as well as its rules.
+    let mut body = serde_json::json!({"text": args.text, "frames": frames});
+    let fields = [
+        ("keyframes", keyframes),
+        ("stages", args.stages.map(Into::into)),
+        ("steps", args.steps.map(Into::into)),
+        ("guidance", args.guidance.map(Into::into)),
+        ("seed", args.seed.map(Into::into)),
+        ("samples", args.samples.map(Into::into)),
+        (
+            "formats",
+            args.features
+                .then(|| serde_json::json!(["joints", "features"])),
+        ),
+    ];
+    for (name, value) in fields {
+        if let Some(value) = value {
+            body[name] = value;
+        }
+    }
+    let parsed = validate::parse_json(body.to_string().as_bytes()).map_err(CliError::Invalid)?;
+    let validated = validate::validate(parsed, &limits, validate::bundle_tokenizer(&bundle))
+        .map_err(CliError::Invalid)?;
+    let (want_joints, frames) = (validated.want_joints, validated.request.frames);
+    let samples = validated.request.samples;
+
+    let handle = Engine::start(bundle.clone(), engine_config(&args.model, 1, 1))
+        .map_err(|e| CliError::Failed(format!("cannot start the engine: {e}")))?;
+    let result = engine::generate_blocking(&handle, validated.request);
+    handle.shutdown();
+    handle.join();
+    let result = result.map_err(|e| CliError::Failed(e.to_string()))?;
+    let seed = result.seed;
+    let total_ms = result.timings.total_ms;
+
+    let fps = bundle.manifest.motion.fps;
+    if args
+        .out
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("npy"))
+    {
+        write_npy(&args.out, &result).map_err(failed("cannot write the .npy file"))?;
+    } else {
+        let response = GenerateResponse::new(result, fps, frames, want_joints);
+        let json = serde_json::to_vec(&response).map_err(|e| CliError::Failed(e.to_string()))?;
+        std::fs::write(&args.out, json)
+            .map_err(|e| CliError::Failed(format!("cannot write {}: {e}", args.out.display())))?;
+    }
+    eprintln!(
+        "wrote {}: {samples} sample(s) of {frames} frames at {fps} fps, seed {seed}, {total_ms:.0} ms",
+        args.out.display()
+    );
+    Ok(())
+}
+
+/// Reads a keyframes file: a JSON array, or an object with a "keyframes" array.
+fn read_keyframes(path: &Path) -> Result<serde_json::Value, CliError> {
+    let text = std::fs::read(path).map_err(|e| {
+        CliError::Failed(format!(
+            "cannot read the keyframes file {}: {e}",
+            path.display()
+        ))
+    })?;
+    let value: serde_json::Value = serde_json::from_slice(&text).map_err(|e| {
+        CliError::Invalid(ApiError::Invalid {
+            field: Some("keyframes".into()),
+            message: format!("keyframes file {} is not JSON: {e}", path.display()),
+        })
+    })?;
+    match value {
+        serde_json::Value::Array(_) => Ok(value),
+        serde_json::Value::Object(mut map) if map.contains_key("keyframes") => {
+            Ok(map.remove("keyframes").unwrap_or_default())
+        }
+        _ => Err(CliError::Invalid(ApiError::invalid(
+            "keyframes",
+            format!(
+                "keyframes file {} must hold a JSON array of keyframes (or an object with a \"keyframes\" array)",
+                path.display()
+            ),
+        ))),
+    }
+}
+
+fn write_npy(path: &Path, result: &crate::job::GenerateResult) -> Result<(), String> {
+    use ndarray_npy::WriteNpyExt;
+    let samples = result.samples.len();
+    let frames = result.samples.first().map_or(0, |s| s.joints.len());
+    let values: Vec<f32> = result
+        .samples
+        .iter()
+        .flat_map(|s| s.joints.iter().flatten().flatten().copied())
+        .collect();
+    let joints = validate::JOINTS;
+    let file = std::fs::File::create(path).map_err(|e| format!("{}: {e}", path.display()))?;
+    let writer = std::io::BufWriter::new(file);
+    if samples == 1 {
+        ndarray::Array3::from_shape_vec((frames, joints, 3), values)
+            .map_err(|e| e.to_string())?
+            .write_npy(writer)
+            .map_err(|e| e.to_string())
+    } else {
+        ndarray::Array4::from_shape_vec((samples, frames, joints, 3), values)
+            .map_err(|e| e.to_string())?
+            .write_npy(writer)
+            .map_err(|e| e.to_string())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::CommandFactory;
+
+    #[test]
+    fn cli_is_consistent() {
+        Cli::command().debug_assert();
+    }
+
+    #[test]
+    fn every_flag_has_an_env_var() {
+        let cmd = Cli::command();
+        for sub in cmd.get_subcommands() {
+            for arg in sub.get_arguments() {
+                let id = arg.get_id().as_str();
+                if matches!(id, "help" | "version") {
+                    continue;
+                }
+                let env = arg.get_env().map(|e| e.to_string_lossy().into_owned());
+                assert!(
+                    env.as_deref().is_some_and(|e| e.starts_with("PMG_")),
+                    "{} --{id} has no PMG_ env var",
+                    sub.get_name()
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn serve_flags_parse() {
+        let cli = Cli::try_parse_from([
+            "pmg",
+            "serve",
+            "--bundle",
+            "b",
+            "--port",
+            "0",
+            "--grpc-port",
+            "0",
+            "--host",
+            "127.0.0.1",
+            "--int8",
+            "--body-limit",
+            "1024",
+            "--log-format",
+            "json",
+        ])
+        .unwrap();
+        assert_eq!(cli.log_format, LogFormat::Json);
+        let Command::Serve(s) = cli.command else {
+            panic!("not serve")
+        };
+        assert!(s.model.int8);
+        assert_eq!((s.port, s.grpc_port, s.body_limit), (0, 0, 1024));
+    }
+
+    #[test]
+    fn keyframe_files() {
+        let dir = std::env::temp_dir().join(format!("pmg-cli-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let write = |name: &str, text: &str| {
+            let p = dir.join(name);
+            std::fs::write(&p, text).unwrap();
+            p
+        };
+        let array = write("a.json", r#"[{"frame": 1, "joints": []}]"#);
+        assert!(read_keyframes(&array).unwrap().is_array());
+        let object = write("o.json", r#"{"keyframes": [{"frame": 1, "joints": []}]}"#);
+        assert!(read_keyframes(&object).unwrap().is_array());
+        let bad = write("b.json", r#"{"frame": 1}"#);
+        let err = read_keyframes(&bad).unwrap_err();
+        assert!(err.to_string().contains("[field: keyframes]"), "{err}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}

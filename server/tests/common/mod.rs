@@ -1,0 +1,299 @@
+//! Shared set-up of the server tests: the tiny bundle, the ONNX Runtime
+//! library, and in-process servers on 127.0.0.1 port 0.
+//!
+//! `server()` is one server per test binary, started on its own runtime
+//! thread so that it outlives each test's runtime. Tests that need special
+//! settings (a tiny queue, a short deadline, a shutdown) start their own with
+//! `start_server` on their runtime.
+//!
+//! A missing bundle or library fails the tests with a message; it never
+//! skips them.
+
+#![allow(dead_code)] // each test binary uses a different part of this module
+
+use pmg_server::api::grpc::proto::motion_generator_client::MotionGeneratorClient;
+use pmg_server::api::{ApiConfig, Server};
+use pmg_server::bundle::{Bundle, LoadOptions};
+use pmg_server::engine::{Engine, EngineConfig, EngineHandle};
+use serde_json::{json, Value};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::{Arc, OnceLock};
+use tonic::transport::Channel;
+
+pub fn repo() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .expect("server/ has a parent")
+        .to_path_buf()
+}
+
+/// `ORT_DYLIB_PATH`, else the onnxruntime wheel in `models/.venv`.
+pub fn ort_dylib() -> PathBuf {
+    if let Some(path) = std::env::var_os("ORT_DYLIB_PATH").filter(|p| !p.is_empty()) {
+        let path = PathBuf::from(path);
+        assert!(
+            path.is_file(),
+            "ORT_DYLIB_PATH={} is not a file: point it at libonnxruntime.so from the onnxruntime wheel",
+            path.display()
+        );
+        return path;
+    }
+    let lib = repo().join("models/.venv/lib");
+    let found = std::fs::read_dir(&lib).ok().and_then(|pythons| {
+        pythons.flatten().find_map(|py| {
+            let capi = py.path().join("site-packages/onnxruntime/capi");
+            std::fs::read_dir(capi)
+                .ok()?
+                .flatten()
+                .map(|e| e.path())
+                .find(|p| {
+                    p.file_name()
+                        .and_then(|n| n.to_str())
+                        .is_some_and(|n| n.starts_with("libonnxruntime.so"))
+                })
+        })
+    });
+    found.unwrap_or_else(|| {
+        panic!(
+            "ONNX Runtime library not found: set ORT_DYLIB_PATH to libonnxruntime.so (from the \
+             onnxruntime wheel); nothing under {}",
+            lib.display()
+        )
+    })
+}
+
+pub fn bundle_dir() -> PathBuf {
+    let dir = repo().join("models/bundles/tiny");
+    assert!(
+        dir.join("manifest.json").is_file(),
+        "the tiny bundle is missing at {} (build it with the models/ tooling) — the server tests need it",
+        dir.display()
+    );
+    dir
+}
+
+pub fn load_bundle() -> Arc<Bundle> {
+    let options = LoadOptions {
+        ort_dylib: Some(ort_dylib()),
+        ..LoadOptions::default()
+    };
+    let dir = bundle_dir();
+    Arc::new(
+        Bundle::load_with(&dir, &options)
+            .unwrap_or_else(|e| panic!("the tiny bundle at {} does not load: {e}", dir.display())),
+    )
+}
+
+pub fn start_engine(bundle: Arc<Bundle>, queue_capacity: usize, max_batch: usize) -> EngineHandle {
+    Engine::start(
+        bundle,
+        EngineConfig {
+            ort_dylib: Some(ort_dylib()),
+            queue_capacity,
+            intra_threads: 1,
+            int8: false,
+            max_batch,
+        },
+    )
+    .unwrap_or_else(|e| panic!("the engine does not start on the tiny bundle: {e}"))
+}
+
+fn local() -> SocketAddr {
+    SocketAddr::from(([127, 0, 0, 1], 0))
+}
+
+/// A server on the caller's runtime, not yet ready (no engine).
+pub async fn start_server(bundle: Arc<Bundle>, config: ApiConfig) -> Server {
+    Server::bind(bundle, local(), local(), config)
+        .await
+        .unwrap_or_else(|e| panic!("cannot start a test server: {e}"))
+}
+
+#[derive(Debug, Clone)]
+pub struct Addrs {
+    pub http: SocketAddr,
+    pub grpc: SocketAddr,
+}
+
+impl Addrs {
+    pub fn url(&self, path: &str) -> String {
+        format!("http://{}{path}", self.http)
+    }
+}
+
+/// The shared, ready server of this test binary.
+pub fn server() -> &'static Addrs {
+    static SERVER: OnceLock<Addrs> = OnceLock::new();
+    SERVER.get_or_init(|| {
+        let (tx, rx) = std::sync::mpsc::channel();
+        std::thread::spawn(move || {
+            let runtime = tokio::runtime::Builder::new_multi_thread()
+                .worker_threads(2)
+                .enable_all()
+                .build()
+                .expect("a tokio runtime for the test server");
+            runtime.block_on(async move {
+                let bundle = load_bundle();
+                let server = start_server(bundle.clone(), ApiConfig::default()).await;
+                let engine = tokio::task::spawn_blocking(move || start_engine(bundle, 64, 8))
+                    .await
+                    .expect("engine start-up");
+                server.set_ready(engine).await.expect("first engine");
+                let addrs = Addrs {
+                    http: server.http_addr(),
+                    grpc: server.grpc_addr(),
+                };
+                let _ = tx.send(addrs);
+                // Serve until the test process exits.
+                std::future::pending::<()>().await;
+            });
+        });
+        rx.recv()
+            .expect("the test server did not start; its panic message is above")
+    })
+}
+
+pub fn http() -> reqwest::Client {
+    reqwest::Client::new()
+}
+
+pub async fn grpc_channel(addr: SocketAddr) -> Channel {
+    Channel::from_shared(format!("http://{addr}"))
+        .expect("valid URI")
+        .connect()
+        .await
+        .unwrap_or_else(|e| panic!("cannot connect to gRPC at {addr}: {e}"))
+}
+
+pub async fn grpc_client(addr: SocketAddr) -> MotionGeneratorClient<Channel> {
+    MotionGeneratorClient::new(grpc_channel(addr).await)
+}
+
+/// POSTs `body` as JSON to /v1/generate; returns the status, headers and JSON.
+pub async fn generate(
+    addrs: &Addrs,
+    body: &Value,
+) -> (reqwest::StatusCode, reqwest::header::HeaderMap, Value) {
+    let response = http()
+        .post(addrs.url("/v1/generate"))
+        .json(body)
+        .send()
+        .await
+        .expect("POST /v1/generate");
+    let status = response.status();
+    let headers = response.headers().clone();
+    let text = response.text().await.expect("response body");
+    let json = serde_json::from_str(&text)
+        .unwrap_or_else(|e| panic!("response is not JSON ({e}): {text}"));
+    (status, headers, json)
+}
+
+/// Keyframe poses of the bundle's golden case with three keyframes: real
+/// poses from the data, so they pass every rule.
+pub fn golden_keyframes() -> Vec<Value> {
+    let path = bundle_dir().join("golden/cases.json");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("cannot read {}: {e}", path.display()));
+    let cases: Value = serde_json::from_str(&text).expect("cases.json is JSON");
+    let case = cases["cases"]
+        .as_array()
+        .and_then(|cases| {
+            cases
+                .iter()
+                .max_by_key(|c| c["keyframes"].as_array().map_or(0, Vec::len))
+        })
+        .expect("cases.json has cases");
+    case["keyframes"]
+        .as_array()
+        .expect("keyframes")
+        .iter()
+        .map(|k| json!({"frame": k["frame"], "joints": k["joints"]}))
+        .collect()
+}
+
+/// One valid pose (22 x 3).
+pub fn pose() -> Value {
+    golden_keyframes()[0]["joints"].clone()
+}
+
+/// A valid request: `frames` frames with keyframes at 0 and frames-1.
+pub fn request(frames: usize) -> Value {
+    json!({
+        "text": "a person walks forward and waves",
+        "frames": frames,
+        "keyframes": [
+            {"frame": 0, "joints": pose()},
+            {"frame": frames - 1, "joints": pose()},
+        ],
+        "stages": 3,
+        "steps": 4,
+        "seed": 42,
+    })
+}
+
+/// The value of one Prometheus sample, e.g.
+/// `pmg_requests_total{outcome="ok",protocol="http"}`; 0 when absent.
+pub fn metric(text: &str, name: &str, labels: &[(&str, &str)]) -> f64 {
+    text.lines()
+        .filter(|l| !l.starts_with('#'))
+        .filter_map(|l| l.rsplit_once(' '))
+        .filter(|(series, _)| {
+            let (metric_name, rest) = series.split_once('{').unwrap_or((series, ""));
+            metric_name == name
+                && labels
+                    .iter()
+                    .all(|(k, v)| rest.contains(&format!("{k}=\"{v}\"")))
+        })
+        .filter_map(|(_, value)| value.parse::<f64>().ok())
+        .sum()
+}
+
+pub async fn metrics_text(addrs: &Addrs) -> String {
+    http()
+        .get(addrs.url("/metrics"))
+        .send()
+        .await
+        .expect("GET /metrics")
+        .text()
+        .await
+        .expect("metrics body")
+}
+
+/// Asserts two JSON values are equal, numbers within `tol`.
+pub fn assert_close(a: &Value, b: &Value, tol: f64, at: &str) {
+    match (a, b) {
+        (Value::Number(x), Value::Number(y)) => {
+            let (x, y) = (
+                x.as_f64().unwrap_or(f64::NAN),
+                y.as_f64().unwrap_or(f64::NAN),
+            );
+            assert!((x - y).abs() <= tol, "{at}: {x} != {y}");
+        }
+        (Value::Array(x), Value::Array(y)) => {
+            assert_eq!(x.len(), y.len(), "{at}: lengths differ");
+            for (i, (x, y)) in x.iter().zip(y).enumerate() {
+                assert_close(x, y, tol, &format!("{at}[{i}]"));
+            }
+        }
+        (Value::Object(x), Value::Object(y)) => {
+            let mut kx: Vec<_> = x.keys().collect();
+            let mut ky: Vec<_> = y.keys().collect();
+            kx.sort();
+            ky.sort();
+            assert_eq!(kx, ky, "{at}: keys differ");
+            for (k, v) in x {
+                assert_close(v, &y[k], tol, &format!("{at}.{k}"));
+            }
+        }
+        _ => assert_eq!(a, b, "{at}"),
+    }
+}
+
+/// The response without its timings (which differ from run to run).
+pub fn without_timings(mut response: Value) -> Value {
+    if let Some(map) = response.as_object_mut() {
+        map.remove("timings");
+    }
+    response
+}

@@ -1,0 +1,510 @@
+//! The HTTP API end to end, on in-process servers with the tiny bundle:
+//! response shapes, SSE order and equality with the unary answer, model
+//! info, health, readiness through a shutdown, metrics, the OpenAPI document
+//! and the transport-level errors (404, 413, 415, 429, 503, 504).
+
+mod common;
+
+use common::{assert_close, generate, http, request, server, without_timings};
+use pmg_server::api::ApiConfig;
+use reqwest::StatusCode;
+use serde_json::{json, Value};
+use std::time::Duration;
+
+fn count(v: &Value) -> usize {
+    v.as_array().map_or(usize::MAX, Vec::len)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn generate_answers_the_documented_shape() {
+    let addrs = server();
+    let (status, headers, body) = generate(addrs, &request(40)).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert!(headers.contains_key("x-request-id"));
+    assert_eq!(body["model_id"], "pmg-tiny-random");
+    assert_eq!(body["fps"], 20.0);
+    assert_eq!(body["frames"], 40);
+    assert_eq!(body["seed"], 42);
+    assert_eq!(count(&body["samples"]), 1);
+
+    let sample = &body["samples"][0];
+    assert_eq!(count(&sample["joints"]), 40);
+    for pose in sample["joints"].as_array().unwrap() {
+        assert_eq!(count(pose), 22);
+        assert!(pose.as_array().unwrap().iter().all(|j| count(j) == 3));
+    }
+    assert!(sample.get("features").is_none(), "features only when asked");
+
+    // Every non-given frame is produced by exactly one stage.
+    let mut produced: Vec<u64> = sample["stages"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .enumerate()
+        .flat_map(|(k, s)| {
+            assert_eq!(s["stage"], k as u64 + 1);
+            s["frames"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|f| f.as_u64().unwrap())
+        })
+        .collect();
+    produced.sort();
+    assert_eq!(produced, (1..39).collect::<Vec<u64>>());
+
+    let reports = sample["keyframes"].as_array().unwrap();
+    assert_eq!(
+        reports
+            .iter()
+            .map(|r| r["frame"].clone())
+            .collect::<Vec<_>>(),
+        [json!(0), json!(39)]
+    );
+    assert!(reports
+        .iter()
+        .all(|r| r["max_joint_error"].as_f64().is_some_and(|e| e >= 0.0)));
+
+    let t = &body["timings"];
+    for key in ["queue_ms", "text_ms", "total_ms"] {
+        assert!(
+            t[key].as_f64().is_some_and(|v| v >= 0.0),
+            "timings.{key}: {t}"
+        );
+    }
+    assert!(t["stage_ms"].is_array());
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn samples_and_formats() {
+    let addrs = server();
+    let mut req = request(24);
+    req["samples"] = json!(2);
+    req["formats"] = json!(["features"]);
+    let (status, _, body) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(count(&body["samples"]), 2);
+    for sample in body["samples"].as_array().unwrap() {
+        assert!(sample.get("joints").is_none(), "joints were not asked for");
+        assert_eq!(count(&sample["features"]), 24);
+        assert_eq!(count(&sample["features"][0]), 267);
+    }
+    // Different samples use different noise.
+    assert_ne!(
+        body["samples"][0]["features"],
+        body["samples"][1]["features"]
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_missing_seed_is_chosen_and_reported() {
+    let mut req = request(20);
+    req.as_object_mut().unwrap().remove("seed");
+    let (status, _, body) = generate(server(), &req).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert!(body["seed"].is_u64());
+}
+
+/// Reads a whole SSE body into (event, data) pairs.
+async fn events(response: reqwest::Response) -> Vec<(String, Value)> {
+    let text = response.text().await.expect("SSE body");
+    let mut out = Vec::new();
+    for block in text.split("\n\n") {
+        let mut name = String::from("message");
+        let mut data = String::new();
+        for line in block.lines() {
+            if let Some(v) = line.strip_prefix("event:") {
+                name = v.trim().to_owned();
+            } else if let Some(v) = line.strip_prefix("data:") {
+                data.push_str(v.trim_start());
+            }
+        }
+        if !data.is_empty() {
+            let value =
+                serde_json::from_str(&data).unwrap_or_else(|e| panic!("bad data ({e}): {data}"));
+            out.push((name, value));
+        }
+    }
+    out
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn sse_streams_stages_then_the_unary_result() {
+    let addrs = server();
+    let mut req = request(48);
+    req["samples"] = json!(2);
+    let response = http()
+        .post(addrs.url("/v1/generate"))
+        .header("accept", "text/event-stream")
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    assert!(response.headers()["content-type"]
+        .to_str()
+        .unwrap()
+        .starts_with("text/event-stream"));
+    let events = events(response).await;
+
+    let (last, stages) = events.split_last().expect("some events");
+    assert_eq!(last.0, "done", "the last event is done: {:?}", last.0);
+    assert!(
+        stages.iter().all(|(name, _)| name == "stage"),
+        "only stage events before done"
+    );
+    let done = &last.1;
+
+    for sample in 0..2u64 {
+        let mine: Vec<&Value> = stages
+            .iter()
+            .map(|(_, d)| d)
+            .filter(|d| d["sample"] == sample)
+            .collect();
+        let stage_count = mine[0]["stages"].as_u64().unwrap() as usize;
+        assert_eq!(
+            mine.len(),
+            stage_count,
+            "one event per stage of sample {sample}"
+        );
+        let final_stages = &done["samples"][sample as usize]["stages"];
+        assert_eq!(count(final_stages), stage_count);
+        for (k, event) in mine.iter().enumerate() {
+            assert_eq!(event["stage"], k as u64 + 1, "stages in order");
+            assert_eq!(event["frames"], final_stages[k]["frames"]);
+            assert_eq!(count(&event["joints"]), count(&event["frames"]));
+            // A stage's frames are final once produced.
+            for (i, frame) in event["frames"].as_array().unwrap().iter().enumerate() {
+                let f = frame.as_u64().unwrap() as usize;
+                assert_close(
+                    &event["joints"][i],
+                    &done["samples"][sample as usize]["joints"][f],
+                    1e-5,
+                    &format!("sample {sample} frame {f}"),
+                );
+            }
+        }
+    }
+
+    let (status, _, unary) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_close(
+        &without_timings(done.clone()),
+        &without_timings(unary),
+        1e-5,
+        "done vs unary",
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn sse_request_errors_are_plain_json() {
+    let mut req = request(40);
+    req["frames"] = json!(5);
+    let response = http()
+        .post(server().url("/v1/generate"))
+        .header("accept", "text/event-stream")
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::BAD_REQUEST);
+    let body: Value = response.json().await.unwrap();
+    assert_eq!(body["field"], "frames");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn model_info_summarises_the_manifest() {
+    let info: Value = http()
+        .get(server().url("/v1/model"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert_eq!(info["model_id"], "pmg-tiny-random");
+    assert_eq!(info["motion"]["fps"], 20.0);
+    assert_eq!(info["motion"]["joints"], 22);
+    assert_eq!(info["limits"]["frames"], json!({"min": 16, "max": 196}));
+    assert_eq!(info["limits"]["max_tokens"], 32);
+    assert_eq!(info["limits"]["stages"], json!({"min": 1, "max": 8}));
+    assert_eq!(info["defaults"]["stages"], 3);
+    assert_eq!(info["text_encoder"]["kind"], "tiny-random");
+    for key in ["name", "license", "attribution"] {
+        assert!(info["data"][key].is_string(), "data.{key}");
+    }
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn health_and_readiness() {
+    let addrs = server();
+    let live = http().get(addrs.url("/healthz")).send().await.unwrap();
+    assert_eq!(live.status(), StatusCode::OK);
+    let ready = http().get(addrs.url("/readyz")).send().await.unwrap();
+    assert_eq!(ready.status(), StatusCode::OK);
+    assert_eq!(ready.json::<Value>().await.unwrap()["status"], "ready");
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn metrics_count_requests() {
+    let addrs = server();
+    let ok = [("protocol", "http"), ("outcome", "ok")];
+    let invalid = [("protocol", "http"), ("outcome", "invalid")];
+    let before = common::metrics_text(addrs).await;
+    let (status, _, _) = generate(addrs, &request(20)).await;
+    assert_eq!(status, StatusCode::OK);
+    let (status, _, _) = generate(addrs, &json!({"text": "", "frames": 20})).await;
+    assert_eq!(status, StatusCode::BAD_REQUEST);
+    let after = common::metrics_text(addrs).await;
+
+    let name = "pmg_requests_total";
+    assert!(
+        common::metric(&after, name, &ok) > common::metric(&before, name, &ok),
+        "{after}"
+    );
+    assert!(common::metric(&after, name, &invalid) > common::metric(&before, name, &invalid));
+    let hist = "pmg_request_duration_seconds_count";
+    assert!(
+        common::metric(&after, hist, &[("protocol", "http")])
+            > common::metric(&before, hist, &[("protocol", "http")])
+    );
+    assert!(after.contains("pmg_in_flight_requests"));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn openapi_documents_what_the_server_accepts() {
+    let addrs = server();
+    let doc: Value = http()
+        .get(addrs.url("/openapi.json"))
+        .send()
+        .await
+        .unwrap()
+        .json()
+        .await
+        .unwrap();
+    assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
+    for path in [
+        "/v1/generate",
+        "/v1/model",
+        "/healthz",
+        "/readyz",
+        "/metrics",
+        "/openapi.json",
+    ] {
+        assert!(doc["paths"].get(path).is_some(), "{path} is documented");
+    }
+    let schemas = &doc["components"]["schemas"];
+    let req = &schemas["GenerateRequest"];
+    assert_eq!(req["additionalProperties"], false);
+    assert_eq!(req["properties"]["frames"]["minimum"], 16);
+    assert_eq!(req["properties"]["frames"]["maximum"], 196);
+
+    // A request using every documented property is accepted ...
+    let mut full = request(30);
+    full["guidance"] = json!(2.5);
+    full["samples"] = json!(1);
+    full["formats"] = json!(["joints", "features"]);
+    let documented: Vec<&String> = req["properties"].as_object().unwrap().keys().collect();
+    let sent: Vec<&String> = full.as_object().unwrap().keys().collect();
+    let (mut d, mut s) = (documented.clone(), sent.clone());
+    d.sort();
+    s.sort();
+    assert_eq!(d, s, "the test sends exactly the documented properties");
+    let (status, _, body) = generate(addrs, &full).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    // ... with every documented response property, and the required ones.
+    for key in schemas["GenerateResponse"]["required"].as_array().unwrap() {
+        assert!(
+            body.get(key.as_str().unwrap()).is_some(),
+            "response has {key}"
+        );
+    }
+    for key in schemas["Sample"]["properties"].as_object().unwrap().keys() {
+        assert!(body["samples"][0].get(key).is_some(), "sample has {key}");
+    }
+    // ... and the required properties are required.
+    for key in req["required"].as_array().unwrap() {
+        let mut missing = full.clone();
+        missing
+            .as_object_mut()
+            .unwrap()
+            .remove(key.as_str().unwrap());
+        let (status, _, body) = generate(addrs, &missing).await;
+        assert_eq!(status, StatusCode::UNPROCESSABLE_ENTITY);
+        assert_eq!(body["field"], *key);
+    }
+    let kinds = &schemas["Error"]["properties"]["type"]["enum"];
+    assert!(kinds
+        .as_array()
+        .unwrap()
+        .contains(&json!("invalid_request")));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn unknown_routes_and_methods_get_json_errors() {
+    let addrs = server();
+    let r = http().get(addrs.url("/v2/nothing")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::NOT_FOUND);
+    assert_eq!(r.json::<Value>().await.unwrap()["type"], "not_found");
+    let r = http().get(addrs.url("/v1/generate")).send().await.unwrap();
+    assert_eq!(r.status(), StatusCode::METHOD_NOT_ALLOWED);
+    assert_eq!(
+        r.json::<Value>().await.unwrap()["type"],
+        "method_not_allowed"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn wrong_content_type_is_415() {
+    let r = http()
+        .post(server().url("/v1/generate"))
+        .header("content-type", "text/plain")
+        .body(request(20).to_string())
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), StatusCode::UNSUPPORTED_MEDIA_TYPE);
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["type"], "unsupported_media_type");
+    assert!(body["error"].as_str().unwrap().contains("application/json"));
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn oversized_bodies_are_413() {
+    let mut req = request(20);
+    req["text"] = json!("a ".repeat(1_200_000)); // 2.4 MB > the 2 MiB default
+    let (status, _, body) = generate(server(), &req).await;
+    assert_eq!(status, StatusCode::PAYLOAD_TOO_LARGE);
+    assert_eq!(body["type"], "payload_too_large");
+    assert_eq!(body["field"], Value::Null);
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn lifecycle_not_ready_ready_deadline_shutting_down() {
+    let bundle = common::load_bundle();
+    let config = ApiConfig {
+        // Nothing finishes in 1 ms: every generation hits the deadline.
+        request_timeout: Duration::from_millis(1),
+        ..ApiConfig::default()
+    };
+    let server = common::start_server(bundle.clone(), config).await;
+    let addrs = common::Addrs {
+        http: server.http_addr(),
+        grpc: server.grpc_addr(),
+    };
+    let status_of = |path: &'static str| {
+        let url = addrs.url(path);
+        async move { http().get(url).send().await.unwrap().status() }
+    };
+
+    assert_eq!(status_of("/healthz").await, StatusCode::OK);
+    assert_eq!(status_of("/readyz").await, StatusCode::SERVICE_UNAVAILABLE);
+    let (status, _, body) = generate(&addrs, &request(20)).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(body["type"], "not_ready");
+
+    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 8, 8))
+        .await
+        .unwrap();
+    server.set_ready(engine).await.unwrap();
+    assert_eq!(status_of("/readyz").await, StatusCode::OK);
+
+    let mut slow = request(196);
+    slow["steps"] = json!(50);
+    slow["samples"] = json!(8);
+    let (status, _, body) = generate(&addrs, &slow).await;
+    assert_eq!(status, StatusCode::GATEWAY_TIMEOUT, "{body}");
+    assert_eq!(body["type"], "deadline_exceeded");
+
+    // After the stream has started, the deadline is an error event.
+    let response = http()
+        .post(addrs.url("/v1/generate"))
+        .header("accept", "text/event-stream")
+        .json(&slow)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.status(), StatusCode::OK);
+    let streamed = events(response).await;
+    let (name, data) = streamed.last().expect("an event");
+    assert_eq!(name, "error");
+    assert_eq!(data["type"], "deadline_exceeded");
+
+    server.begin_shutdown().await;
+    assert_eq!(status_of("/readyz").await, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(status_of("/healthz").await, StatusCode::OK);
+    let (status, _, body) = generate(&addrs, &request(20)).await;
+    assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
+    assert_eq!(body["type"], "shutting_down");
+    server.stop(Duration::from_secs(10)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_full_queue_is_429_with_retry_after() {
+    let bundle = common::load_bundle();
+    let server = common::start_server(bundle.clone(), ApiConfig::default()).await;
+    // One job runs, one waits; the rest must be refused.
+    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 1, 1))
+        .await
+        .unwrap();
+    server.set_ready(engine).await.unwrap();
+    let addrs = common::Addrs {
+        http: server.http_addr(),
+        grpc: server.grpc_addr(),
+    };
+    // Long enough (about a second) that all requests arrive while the first runs.
+    let mut heavy = request(196);
+    heavy["steps"] = json!(20);
+    heavy["samples"] = json!(8);
+    let calls = (0..6).map(|_| {
+        let (addrs, heavy) = (addrs.clone(), heavy.clone());
+        tokio::spawn(async move { generate(&addrs, &heavy).await })
+    });
+    let mut refused = 0;
+    for call in calls.collect::<Vec<_>>() {
+        let (status, headers, body) = call.await.unwrap();
+        if status == StatusCode::TOO_MANY_REQUESTS {
+            refused += 1;
+            assert_eq!(body["type"], "overloaded");
+            assert_eq!(headers["retry-after"], "1");
+        } else {
+            assert_eq!(status, StatusCode::OK, "{body}");
+        }
+    }
+    assert!(
+        refused >= 1,
+        "with a queue of one, 6 concurrent heavy requests see a 429"
+    );
+    server.stop(Duration::from_secs(60)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn shutdown_drains_in_flight_requests() {
+    let bundle = common::load_bundle();
+    let server = common::start_server(bundle.clone(), ApiConfig::default()).await;
+    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 8, 8))
+        .await
+        .unwrap();
+    server.set_ready(engine).await.unwrap();
+    let url = format!("http://{}/v1/generate", server.http_addr());
+    let mut req = request(120);
+    req["steps"] = json!(20);
+    req["stages"] = json!(3);
+    let mut response = http()
+        .post(url)
+        .header("accept", "text/event-stream")
+        .header("x-request-id", "drain-test-1")
+        .json(&req)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(response.headers()["x-request-id"], "drain-test-1");
+    // The first stage event proves the job is running; then shut down.
+    let first = response.chunk().await.unwrap().expect("a first event");
+    assert!(String::from_utf8_lossy(&first).contains("event: stage"));
+    let stopping = tokio::spawn(server.stop(Duration::from_secs(60)));
+    let rest = events(response).await;
+    let (name, data) = rest.last().expect("more events");
+    assert_eq!(name, "done", "the in-flight request finished: {data}");
+    stopping.await.unwrap().unwrap();
+}

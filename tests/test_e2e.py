@@ -1,0 +1,167 @@
+"""End to end across the language boundary: a bundle exported by `models/` (from a
+short real training run) is served by the Rust `pmg` binary and called over HTTP.
+
+Run by scripts/test.sh after the Rust build (PMG_BIN may name the binary).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import socket
+import subprocess
+import sys
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pmg import data as D
+from pmg import motion as M
+from pmg.bundle import load_bundle
+from pmg.config import load_config
+from pmg.export import export_bundle
+from pmg.train import train
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def _binary() -> Path:
+    b = Path(os.environ.get("PMG_BIN", ROOT / "target" / "debug" / "pmg"))
+    if not b.exists():
+        pytest.fail(f"service binary {b} not found: build it with `cargo build -p pmg-server` or set PMG_BIN")
+    return b
+
+
+def _ort() -> str:
+    p = os.environ.get("ORT_DYLIB_PATH")
+    if not p or not Path(p).exists():
+        pytest.fail("ORT_DYLIB_PATH must name libonnxruntime.so (scripts/test.sh sets it)")
+    return p
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _call(url: str, body: dict | None = None) -> tuple[int, dict]:
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=120) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read())
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory) -> Path:
+    """A tiny model trained for a few steps on synthetic data, exported as a bundle."""
+    tmp = tmp_path_factory.mktemp("e2e")
+    data = tmp / "data"
+    D.write_synthetic_dataset(data, n_clips=12, seed=3)
+    cfg = load_config(ROOT / "models" / "configs" / "tiny.toml")
+    ckpt = train(cfg, data, tmp / "run", steps=12, device="cpu", quiet=True)
+    out = tmp / "bundle"
+    export_bundle(ckpt, out)
+    load_bundle(out)  # the export's own check, once more from disk
+    return out
+
+
+@pytest.fixture(scope="module")
+def server(exported):
+    http, grpc = _free_port(), _free_port()
+    proc = subprocess.Popen(
+        [str(_binary()), "serve", "--bundle", str(exported), "--port", str(http), "--grpc-port", str(grpc),
+         "--host", "127.0.0.1", "--ort-dylib", _ort()],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+    )
+    base = f"http://127.0.0.1:{http}"
+    deadline = time.time() + 60
+    while True:
+        if proc.poll() is not None:
+            pytest.fail(f"pmg serve exited with {proc.returncode}:\n{proc.stdout.read()}")
+        try:
+            with urllib.request.urlopen(base + "/readyz", timeout=2) as r:
+                if r.status == 200:
+                    break
+        except OSError:
+            pass
+        if time.time() > deadline:
+            proc.kill()
+            pytest.fail("pmg serve did not become ready in 60 s")
+        time.sleep(0.2)
+    yield base
+    proc.terminate()
+    try:
+        proc.wait(timeout=20)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+
+
+def _world_pose(kind: str, seed: int) -> np.ndarray:
+    """A synthetic clip's pose, turned and moved in the world so canonicalization matters."""
+    joints, _ = D.synth_clip(kind, 40, np.random.default_rng(seed))
+    pose = joints[20].astype(np.float64)
+    c, s = np.cos(1.1), np.sin(1.1)
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    return (pose @ rot.T + np.array([3.0, 0.0, -2.0])).astype(np.float32)
+
+
+def test_model_endpoint_describes_the_exported_bundle(server, exported):
+    status, body = _call(server + "/v1/model")
+    assert status == 200
+    manifest = json.loads((exported / "manifest.json").read_text())
+    assert body["model_id"] == manifest["model_id"]
+
+
+def test_generated_motion_decodes_the_same_in_python(server, exported):
+    """The service's features, decoded by pmg.motion and moved back by the canonical
+    transform of the keyframes, give the service's world joints; keyframes come back
+    where they were given."""
+    b = load_bundle(exported)
+    kinds = sorted(D.SYNTH_MOTIONS)
+    p0, p1 = _world_pose(kinds[0], 1), _world_pose(kinds[-1], 2)
+    keyframes = [{"frame": 4, "joints": p0.tolist()}, {"frame": 30, "joints": p1.tolist()}]
+    req = {"text": "a person walks forward", "frames": 40, "keyframes": keyframes, "stages": 3, "steps": 5,
+           "seed": 11, "formats": ["joints", "features"]}
+    status, body = _call(server + "/v1/generate", req)
+    assert status == 200, body
+    sample = body["samples"][0]
+    joints = np.asarray(sample["joints"], dtype=np.float64)
+    feats = np.asarray(sample["features"], dtype=np.float64)
+    assert joints.shape == (40, 22, 3) and feats.shape == (40, 267)
+    transform = M.canonical_transform([p0, p1])
+    decoded = transform.invert(M.pmg_to_joints(feats.astype(np.float32)))
+    np.testing.assert_allclose(decoded, joints, atol=1e-4)
+    np.testing.assert_allclose(joints[4], p0, atol=1e-4)
+    np.testing.assert_allclose(joints[30], p1, atol=1e-4)
+    frames = sorted(f for st in sample["stages"] for f in st["frames"])
+    assert frames == [f for f in range(40) if f not in (4, 30)]
+    assert all(k["max_joint_error"] < 1e-4 for k in sample["keyframes"])
+    # The service's partition is the Python one.
+    from pmg.partition import stage_of_frames
+    stage = stage_of_frames(40, [4, 30], 3)
+    for st in sample["stages"]:
+        assert all(stage[f] == st["stage"] for f in st["frames"])
+    # The given frames' features are the Python keyframe encoding.
+    _, _, enc = M.encode_keyframes([(4, p0), (30, p1)], b.mean, b.std, b.manifest["keyframe"]["contact_height"])
+    norm = (feats[[4, 30]] - b.mean) / b.std
+    np.testing.assert_allclose(norm[:, M.GIVEN_DIMS], enc[:, M.GIVEN_DIMS], atol=1e-3)
+
+
+def test_same_seed_same_motion_and_bad_input_is_named(server):
+    req = {"text": "a person waves the right hand", "frames": 40, "steps": 3, "seed": 5}
+    s1, b1 = _call(server + "/v1/generate", req)
+    s2, b2 = _call(server + "/v1/generate", req)
+    assert s1 == s2 == 200
+    assert b1["samples"][0]["joints"] == b2["samples"][0]["joints"]
+    s3, b3 = _call(server + "/v1/generate", {**req, "seed": 6})
+    assert s3 == 200 and b3["samples"][0]["joints"] != b1["samples"][0]["joints"]
+    status, err = _call(server + "/v1/generate", {**req, "frames": 100000})
+    assert status == 400 and err["field"] == "frames"
