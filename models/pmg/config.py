@@ -51,6 +51,10 @@ class TrainConfig:
     stages: int = 3  # K
     max_given: int = 2  # N_f: n_f ~ U{1..N_f}
     zeta: float = 0.001  # probability of no given frame
+    # Move each sample by the rigid transform the service applies to keyframes (the
+    # earliest given frame's root to the XZ origin, facing +Z), so training sees given
+    # frames where serving puts them. False: the official code's clip coordinates.
+    canonicalize_given: bool = True
     tau: float = 0.3  # pseudo-frame replacement probability (per sample, k > 1)
     text_dropout: float = 0.1  # eta: caption -> "" with this probability
     pseudo_start: int = 0  # pseudo-frame replacement only from this step on

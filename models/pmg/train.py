@@ -202,9 +202,45 @@ def draw_given(lengths: torch.Tensor, T: int, max_given: int, zeta: float, g: to
     return rank < n_f[:, None]
 
 
+def canonicalize_to_first_given(motion: torch.Tensor, given_values: torch.Tensor, given: torch.Tensor,
+                                mean: torch.Tensor, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Apply to each row the service's keyframe transform (docs/contract.md section 1):
+    a Y rotation plus an XZ shift that puts the row's earliest given frame at the XZ
+    origin facing +Z (its keyframe yaw becomes 0). Only yaw and root (dims 0:4) change;
+    the 263 HumanML3D dims are root-relative and facing-relative, so invariant. Rows
+    without a given frame are left as they are (the service's identity transform).
+    `motion` and `given_values` are normalized [B, T, 267]; `given` is [B, T] bool."""
+    has = given.any(dim=1)
+    first = given.float().argmax(dim=1)  # index of the first True
+    rows = torch.arange(given.shape[0], device=given.device)
+    key = given_values[rows, first] * std + mean  # the keyframe encoding of that frame
+    beta = -key[:, 0]  # rotate by -phi_key so the keyframe faces +Z
+    sx, sz = key[:, 1], key[:, 3]
+    c, s = torch.cos(beta)[:, None], torch.sin(beta)[:, None]
+
+    def move(norm: torch.Tensor, only: torch.Tensor) -> torch.Tensor:
+        raw = norm * std + mean
+        dx, dz = raw[..., 1] - sx[:, None], raw[..., 3] - sz[:, None]
+        # row vector (dx, 0, dz) @ R_y(beta), R_y(b) = [[c,0,s],[0,1,0],[-s,0,c]]
+        moved = raw.clone()
+        moved[..., 0] = raw[..., 0] + beta[:, None]
+        moved[..., 1] = dx * c - dz * s
+        moved[..., 3] = dx * s + dz * c
+        out = (moved - mean) / std
+        keep = (~has)[:, None, None] | ~only[..., None]
+        return torch.where(keep, norm, out)
+
+    valid = torch.ones_like(given)
+    return move(motion, valid), move(given_values, given)
+
+
 class Trainer:
-    def __init__(self, cfg: Config, model: PMGModel, text: TextFeatures, device, rank: int = 0, world: int = 1):
+    def __init__(self, cfg: Config, model: PMGModel, text: TextFeatures, device, rank: int = 0, world: int = 1,
+                 mean=None, std=None):
         self.cfg, self.t = cfg, cfg.train
+        # normalization, for canonicalize_given
+        self.mean = None if mean is None else torch.as_tensor(np.asarray(mean, np.float32), device=device)
+        self.std = None if std is None else torch.as_tensor(np.asarray(std, np.float32), device=device)
         self.device, self.rank, self.world = torch.device(device), rank, world
         self.model = model.to(self.device)
         self.ema = copy.deepcopy(model).eval().requires_grad_(False)
@@ -257,6 +293,8 @@ class Trainer:
             given_values = batch["given"].float().to(dev)
         else:
             given_values = motion * self.dim_mask
+        if t.canonicalize_given and self.mean is not None:
+            motion, given_values = canonicalize_to_first_given(motion, given_values, given_d, self.mean, self.std)
         frames = torch.where(given_d[..., None], given_values, motion)
 
         n_pseudo = int(pseudo.sum())
@@ -440,9 +478,9 @@ def train(
     cfg.model.text_dim = encoder.dim
     model = PMGModel(cfg.model)
     text = TextFeatures(encoder, dev, cache=tc.cache_text)
-    trainer = Trainer(cfg, model, text, dev, rank, world)
-
     mean, std = pdata.load_mean_std(data_root)
+    trainer = Trainer(cfg, model, text, dev, rank, world, mean=mean, std=std)
+
     ds = pdata.MotionDataset(data_root, cfg.data.split, mean, std, train=True, **cfg.data.options)
     sampler = ResumableSampler(ds, world, rank, tc.seed)
     steps_per_epoch = sampler.num_samples // per_rank

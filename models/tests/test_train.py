@@ -1,9 +1,11 @@
 import json
 import math
 
+import numpy as np
 import pytest
 import torch
 
+from pmg import data as D
 from pmg.config import configs_dir, load_config
 from pmg.model import load_checkpoint
 from pmg.motion import given_mask
@@ -167,3 +169,36 @@ def test_prepare_given_frames_masked_and_pseudo_frames_replace_earlier_stages():
         cp = set(pos[i][kind[i] > 0].tolist())
         assert tp and not tp & cp
     assert inp["n_pseudo"] == int(((kind == 2).sum(1) > 0).sum()) > 0
+
+
+def test_canonicalize_puts_the_first_given_frame_at_the_origin_facing_z():
+    """The training transform is the service's keyframe transform: after it, the
+    earliest given frame has yaw 0 and root XZ 0, the joints of every frame are moved
+    rigidly (distances between frames kept), and rows without a given frame are untouched."""
+    from pmg import motion as M
+    from pmg.train import canonicalize_to_first_given
+
+    rng = np.random.default_rng(0)
+    T = 30
+    clip, _ = D.synth_clip(sorted(D.SYNTH_MOTIONS)[0], T, rng)
+    raw = M.hml_to_pmg(M.joints_to_hml(clip))[:T]
+    mean = raw.mean(0)
+    std = raw.std(0) + 0.1
+    keyraw = M.keyframe_raw267(M.pmg_to_joints(raw))
+    norm = torch.tensor((raw - mean) / std, dtype=torch.float32)[None].repeat(2, 1, 1)
+    gnorm = torch.tensor(M.mask_given((keyraw - mean) / std), dtype=torch.float32)[None].repeat(2, 1, 1)
+    given = torch.zeros(2, T, dtype=torch.bool)
+    given[0, [7, 20]] = True  # row 1: no given frame
+    m2, g2 = canonicalize_to_first_given(norm, gnorm, given, torch.tensor(mean), torch.tensor(std))
+    out = m2[0].numpy() * std + mean
+    gout = g2[0].numpy() * std + mean
+    assert abs(gout[7, 0]) < 1e-5 and abs(gout[7, 1]) < 1e-5 and abs(gout[7, 3]) < 1e-5
+    j_before, j_after = M.pmg_to_joints(raw), M.pmg_to_joints(out)
+    # a rigid motion of the whole clip: pairwise distances between frames' roots kept
+    d0 = np.linalg.norm(j_before[:, 0] - j_before[7, 0], axis=-1)
+    d1 = np.linalg.norm(j_after[:, 0] - j_after[7, 0], axis=-1)
+    np.testing.assert_allclose(d0, d1, atol=1e-4)
+    np.testing.assert_allclose(M.pmg_to_joints(gout[[7, 20]]), j_after[[7, 20]], atol=1e-4)
+    assert np.abs(j_after[7, 0, [0, 2]]).max() < 1e-4
+    torch.testing.assert_close(m2[1], norm[1])
+    torch.testing.assert_close(g2[1], gnorm[1])

@@ -1,0 +1,282 @@
+"""pmg-eval: each metric on constructed motions, the run's wiring with a stub model, and the
+script end to end on a tiny synthetic dataset with the tiny bundle and a tiny checkpoint."""
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from pmg import evaluate as E
+from pmg import motion as M
+from pmg.bundle import load_bundle
+from pmg.data import synth_clip, write_synthetic_dataset
+
+TINY = Path(__file__).resolve().parents[1] / "bundles" / "tiny"
+
+
+def _pose(seed=0):
+    """A plausible standing pose [22, 3]: the synthetic data's stand clip, frame 0."""
+    j, _ = synth_clip("stand", 10, np.random.default_rng(seed))
+    return j[0].astype(np.float64)
+
+
+# --------------------------------------------------------------------------------------------
+# metrics
+# --------------------------------------------------------------------------------------------
+
+
+def test_mpjpe_of_a_known_offset():
+    rng = np.random.default_rng(1)
+    real = rng.normal(size=(30, 22, 3))
+    pred = real + np.array([0.03, 0.04, 0.0])  # 5 cm everywhere
+    assert E.mpjpe(pred, real) == pytest.approx(0.05, abs=1e-12)
+    pred2 = real.copy()
+    pred2[[3, 7]] += np.array([0.0, 0.0, 0.2])
+    assert E.mpjpe(pred2, real, frames=[3, 7]) == pytest.approx(0.2)
+    assert E.mpjpe(pred2, real, frames=[0, 1, 2, 3]) == pytest.approx(0.05)
+    assert E.mpjpe(pred2, real) == pytest.approx(0.4 / 30)
+    # root-relative: a translated motion has the same pose
+    moved = real + np.array([1.0, 0.5, -2.0]) * np.arange(30)[:, None, None]
+    assert E.mpjpe(E.root_relative(moved), E.root_relative(real)) == pytest.approx(0.0, abs=1e-12)
+    assert E.mpjpe(moved, real) > 1.0
+    with pytest.raises(ValueError):
+        E.mpjpe(pred, real[:-1])
+    with pytest.raises(ValueError):
+        E.mpjpe(pred, real, frames=[])
+
+
+def test_keyframe_error_max_and_mean():
+    j = np.zeros((10, 22, 3))
+    target = np.zeros((22, 3))
+    target[5] = [0.0, 0.1, 0.0]
+    mx, mean = E.keyframe_error(j, [(2, target), (6, np.zeros((22, 3)))])
+    assert mx == pytest.approx(0.1)
+    assert mean == pytest.approx(0.1 / 44)
+
+
+def test_hold_and_lerp_baselines():
+    a, b = np.zeros((22, 3)), np.ones((22, 3))
+    hold = E.hold_baseline(7, [5, 1], np.stack([b, a]))  # unsorted input
+    assert hold.shape == (7, 22, 3)
+    # frames 0..3 nearest to 1 (3 is a tie: the earlier), 4..6 nearest to 5
+    assert [float(hold[t, 0, 0]) for t in range(7)] == [0, 0, 0, 0, 1, 1, 1]
+    lerp = E.lerp_baseline(7, [1, 5], np.stack([a, b]))
+    assert [float(lerp[t, 3, 2]) for t in range(7)] == pytest.approx([0, 0, 0.25, 0.5, 0.75, 1, 1])
+    one = E.lerp_baseline(4, [2], b[None])
+    assert np.all(one == 1) and np.all(E.hold_baseline(4, [2], b[None]) == 1)
+    with pytest.raises(ValueError):
+        E.hold_baseline(4, [4], b[None])
+    with pytest.raises(ValueError):
+        E.lerp_baseline(4, [1, 1], np.stack([a, b]))
+
+
+def test_transition_jump():
+    j = np.zeros((6, 22, 3))
+    j[2] += [0.0, 0.3, 0.0]  # the given frame pops 30 cm out of a still motion
+    v, n = E.transition_jump(j, [2])
+    assert (v, n) == (pytest.approx(0.3), 2)
+    v, n = E.transition_jump(j, [0, 1])  # neighbours: only frame 2 (0's other side is out, 1 is given)
+    assert n == 1 and v == pytest.approx(0.3)
+
+
+def _feet(n, y_left, y_right, vx_left, vx_right, fps=20):
+    j = np.zeros((n, 22, 3))
+    t = np.arange(n) / fps
+    j[:, 10, 1], j[:, 11, 1] = y_left, y_right
+    j[:, 10, 0], j[:, 11, 0] = vx_left * t, vx_right * t
+    j[:, 11, 2] = 0.2
+    return j
+
+
+def test_foot_skating_of_a_sliding_foot():
+    # both feet on the floor, sliding at 1 m/s (5 cm a frame at 20 fps)
+    s = E.foot_skating(_feet(21, 0.0, 0.0, 1.0, 1.0))
+    assert s["skate_speed"] == pytest.approx(1.0)
+    assert s["skate_ratio"] == 1.0 and s["near_floor"] == 1.0 and s["frame_pairs"] == 20
+    # planted feet: no skating
+    s = E.foot_skating(_feet(21, 0.0, 0.01, 0.0, 0.0))
+    assert s["skate_speed"] == 0.0 and s["skate_ratio"] == 0.0
+    # a foot in the air moving fast does not count; the planted one gives the speed 0
+    s = E.foot_skating(_feet(21, 0.0, 0.3, 0.0, 3.0))
+    assert s["skate_speed"] == 0.0 and s["skate_ratio"] == 0.0 and s["near_floor"] == 0.5
+    # weighting: a foot at half the height threshold weighs 2 - sqrt(2)
+    w = 2 - np.sqrt(2)
+    s = E.foot_skating(_feet(21, 0.0, E.SKATE_HEIGHT / 2, 0.0, 1.0))
+    assert s["skate_speed"] == pytest.approx(w * 1.0 / (1 + w))
+    assert s["skate_ratio"] == 1.0  # below 5 cm and 5 cm a frame > 2.5 cm
+    # slow slide (1 cm a frame) is counted in the speed but not in the ratio
+    s = E.foot_skating(_feet(21, 0.0, 0.0, 0.2, 0.2))
+    assert s["skate_speed"] == pytest.approx(0.2) and s["skate_ratio"] == 0.0
+    # nothing near the floor: speed undefined
+    assert np.isnan(E.foot_skating(_feet(5, 0.5, 0.5, 1.0, 1.0))["skate_speed"])
+
+
+def test_foot_skating_pools_motions_exactly():
+    a = _feet(11, 0.0, 0.0, 1.0, 1.0)  # 10 pairs at 1 m/s
+    b = _feet(31, 0.0, 0.0, 0.0, 0.0)  # 30 pairs at 0
+    s = E.foot_skating([a, b])
+    assert s["skate_speed"] == pytest.approx(10 / 40)
+    assert s["skate_ratio"] == pytest.approx(10 / 40)
+    assert s["frame_pairs"] == 40
+
+
+def test_root_travel_and_wrist_lift():
+    pose = _pose()
+    n = 40
+    walk = np.repeat(pose[None], n, axis=0)
+    walk[..., 2] += np.linspace(0, 2.0, n)[:, None]  # 2 m forward
+    walk[..., 0] += np.linspace(0, 1.5, n)[:, None]  # and 1.5 m sideways
+    assert E.root_travel(walk) == pytest.approx(2.5)
+    still = np.repeat(pose[None], n, axis=0)
+    assert E.root_travel(still) == pytest.approx(0.0)
+
+    raise_l = still.copy()
+    up = np.sin(np.linspace(0, np.pi, n))  # up and down again, peak mid-clip
+    raise_l[:, 20, 1] += 0.8 * up
+    raise_l[:, 21, 1] += 0.1 * np.cos(np.linspace(0, np.pi, n))  # the other wrist moves a little
+    v, t = E.wrist_lift(raise_l)
+    assert t == int(np.argmax(raise_l[:, 20, 1]))
+    assert v == pytest.approx(raise_l[t, 20, 1] - raise_l[t, 21, 1]) and v > 0.5
+    # the mirrored motion raises the right hand: the same size, the other sign
+    vm, tm = E.wrist_lift(M.mirror_joints(raise_l))
+    assert tm == t and vm == pytest.approx(-v, abs=1e-6)
+
+
+def test_given_frames_seeded_distinct_sorted():
+    a = E.given_frames(50, 4, seed=0, clip_index=3)
+    assert a == E.given_frames(50, 4, seed=0, clip_index=3)
+    assert a == sorted(set(a)) and len(a) == 4 and all(0 <= f < 50 for f in a)
+    assert a != E.given_frames(50, 4, seed=1, clip_index=3)
+
+
+# --------------------------------------------------------------------------------------------
+# the run, with a stub model: its wiring against the metric functions
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synth(tmp_path_factory):
+    root = tmp_path_factory.mktemp("synth")
+    write_synthetic_dataset(root, n_clips=20, seed=0, min_frames=40, max_frames=56)
+    return root
+
+
+class LerpModel(E.EvalModel):
+    """'Generates' the lerp baseline of the keyframes (or the first keyframe held)."""
+
+    def __init__(self):
+        super().__init__("stub", "-", "stub-lerp", None, np.zeros(267, np.float32), np.ones(267, np.float32),
+                         np.array(M.DEFAULT_CONTACT_HEIGHT, np.float32), 16, 196,
+                         {"stages": 3, "steps": 10, "guidance": 3.0}, {"source": "stub", "path": "-",
+                                                                      "model_id": "stub-lerp"})
+        self.calls = []
+
+    def generate(self, text, n_frames, keyframes, stages, steps, guidance, seed):
+        self.calls.append((text, n_frames, [f for f, _ in keyframes], stages, steps, guidance, seed))
+        f = [int(a) for a, _ in keyframes]
+        return E.lerp_baseline(n_frames, f, np.stack([p for _, p in keyframes]))
+
+
+def test_evaluate_wiring_with_a_stub_model(synth):
+    m = LerpModel()
+    ev = E.evaluate(m, synth, n_clips=2, seed=0, stages=(1, 3), control_seeds=2, control_frames=48)
+    assert ev["format"] == E.FORMAT and ev["data"]["clips"] == 2
+    for g in (1, 2, 4):
+        r = ev["mpjpe_m"][f"given_{g}"]
+        assert r["pmg_k1"] == r["pmg_k3"] == r["lerp"]  # the model is the lerp baseline
+        rl = ev["mpjpe_root_relative_m"][f"given_{g}"]
+        assert rl["pmg_k1"] == rl["lerp"] and rl["frames"] == r["frames"]
+        assert r["hold"] is not None and r["frames"] > 0
+    for k in (1, 3):
+        assert ev["keyframe_error_m"][f"pmg_k{k}"]["max"] == 0.0
+    # the foot-skating of the generated motions is that of the lerp motions, recomputed here
+    clips, _ = E.load_clips(synth, "test", 2, 16, 196, 0)
+    lerps = []
+    for ci, c in enumerate(clips):
+        for g in (1, 2, 4):
+            f = E.given_frames(len(c.joints), g, 0, ci)
+            lerps.append(E.lerp_baseline(len(c.joints), f, c.joints[f]))
+    want = E.foot_skating(lerps)
+    got = ev["foot_skating"]["pmg_k1"]
+    assert got["frame_pairs"] == want["frame_pairs"]
+    assert got["skate_ratio"] == pytest.approx(want["skate_ratio"], abs=1e-4)
+    real = E.foot_skating([c.joints for c in clips])
+    assert ev["foot_skating"]["real"]["skate_ratio"] == pytest.approx(real["skate_ratio"], abs=1e-4)
+    # text control: a held pose travels nowhere, for either prompt -> the claim does not hold
+    tc = ev["text_control"]
+    assert tc["walk_vs_wave"]["walk_mean"] == 0.0 and tc["walk_vs_wave"]["holds"] is False
+    assert tc["raise_left"]["left_mean"] == tc["raise_left"]["right_mean"]
+    # generation calls: 2 clips x 3 given counts x 2 K, then 2 seeds x 4 prompts; K=1 and K=3 share seeds
+    assert len(m.calls) == 2 * 3 * 2 + 2 * 4
+    run = m.calls[:12]
+    assert [c[3] for c in run[:2]] == [1, 3] and run[0][6] == run[1][6] and run[0][2] == run[1][2]
+    ctrl = m.calls[12:]
+    assert {c[0] for c in ctrl} == set(E.CONTROL_PROMPTS.values())
+    assert all(c[1] == 48 and c[2] == [0] and c[3] == 3 for c in ctrl)
+    assert len({c[6] for c in ctrl[:4]}) == 1  # the prompts of one seed share the noise seed
+    json.dumps(ev, allow_nan=False)
+    page = E.render_results(ev)
+    for h in ("## 1. Keyframe error", "## 2.", "## 3. Foot skating", "## 4. Text control", "## Reproduce"):
+        assert h in page
+
+
+# --------------------------------------------------------------------------------------------
+# end to end: the script on the tiny bundle and on a tiny checkpoint
+# --------------------------------------------------------------------------------------------
+
+
+def test_script_end_to_end_on_the_tiny_bundle(synth, tmp_path, capsys):
+    bundle = tmp_path / "tiny"
+    shutil.copytree(TINY, bundle)
+    results, js = tmp_path / "results.md", tmp_path / "ev.json"
+    rc = E.main(["--bundle", str(bundle), "--data", str(synth), "--clips", "2", "--control-seeds", "1",
+                 "--control-frames", "40", "--steps", "3", "--threads", "1", "--write-manifest",
+                 "--results", str(results), "--json", str(js), "--quiet"])
+    assert rc == 0
+    assert "pmg-eval: pmg-tiny-random" in capsys.readouterr().out
+    ev = json.loads(js.read_text())
+    b = load_bundle(bundle)  # the rewritten manifest is valid and its hashes still match
+    assert b.manifest["evaluation"] == ev
+    assert set(ev) >= {"format", "date", "command", "model", "data", "settings", "keyframe_error_m", "mpjpe_m",
+                       "mpjpe_root_relative_m",                       "transition_m", "foot_skating", "text_control", "runtime"}
+    assert ev["model"]["model_id"] == "pmg-tiny-random" and ev["model"]["source"] == "bundle"
+    assert ev["settings"]["steps"] == 3 and ev["settings"]["stages"] == [1, 3]
+    assert ev["command"].startswith("pmg-eval --bundle")
+    assert set(ev["mpjpe_m"]) == {"given_1", "given_2", "given_4"}
+    for r in ev["mpjpe_m"].values():
+        assert set(r) == {"frames", "hold", "lerp", "pmg_k1", "pmg_k3"}
+        assert all(v >= 0 for k, v in r.items())
+    for k in ("pmg_k1", "pmg_k3"):
+        assert ev["keyframe_error_m"][k]["max"] < 1e-4  # the given poses come back (float32 round-off)
+    assert set(ev["foot_skating"]) == {"real", "pmg_k1", "pmg_k3"}
+    assert ev["text_control"]["keyframe_error"]["max"] < 1e-4
+    assert isinstance(ev["text_control"]["walk_vs_wave"]["holds"], bool)
+    page = results.read_text()
+    assert "pmg-tiny-random" in page and ev["command"] in page and ev["date"] in page
+    # the committed bundle is untouched
+    assert "evaluation" not in json.loads((TINY / "manifest.json").read_text())
+
+
+def test_script_on_a_checkpoint(synth, tmp_path):
+    from pmg.tiny_bundle import build_checkpoint
+
+    ck = build_checkpoint(tmp_path / "checkpoint.pt")
+    js = tmp_path / "ev.json"
+    rc = E.main(["--checkpoint", str(ck), "--data", str(synth), "--clips", "1", "--stages", "2",
+                 "--steps", "2", "--control-seeds", "1", "--control-frames", "40", "--json", str(js), "--quiet"])
+    assert rc == 0
+    ev = json.loads(js.read_text())
+    assert ev["model"]["source"] == "checkpoint" and ev["model"]["training_steps"] == 0
+    assert ev["settings"]["stages"] == [2] and set(ev["mpjpe_m"]["given_1"]) == {"frames", "hold", "lerp", "pmg_k2"}
+    assert ev["keyframe_error_m"]["pmg_k2"]["max"] < 1e-4
+
+
+def test_script_rejects_bad_options(tmp_path):
+    with pytest.raises(SystemExit):
+        E.main(["--checkpoint", "x.pt", "--write-manifest"])
+    with pytest.raises(SystemExit):
+        E.main(["--bundle", str(TINY), "--checkpoint", "x.pt"])
+    with pytest.raises(SystemExit):
+        E.main(["--bundle", str(TINY), "--stages", "0"])
