@@ -206,19 +206,20 @@ def canonicalize_to_first_given(motion: torch.Tensor, given_values: torch.Tensor
                                 mean: torch.Tensor, std: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     """Apply to each row the service's keyframe transform (docs/contract.md section 1):
     a Y rotation plus an XZ shift that puts the row's earliest given frame at the XZ
-    origin facing +Z (its keyframe yaw becomes 0). Only yaw and root (dims 0:4) change;
-    the 263 HumanML3D dims are root-relative and facing-relative, so invariant. Rows
-    without a given frame are left as they are (the service's identity transform).
-    `motion` and `given_values` are normalized [B, T, 267]; `given` is [B, T] bool."""
-    has = given.any(dim=1)
-    first = given.float().argmax(dim=1)  # index of the first True
+    origin facing +Z (its keyframe yaw becomes 0). A row without a given frame is
+    anchored on its frame 0 instead: the service starts such a motion at the origin
+    facing +Z. Only yaw and root (dims 0:4) change; the 263 HumanML3D dims are
+    root-relative and facing-relative, so invariant. `motion` and `given_values` are
+    normalized [B, T, 267] (`given_values` holds every frame's keyframe encoding);
+    `given` is [B, T] bool."""
+    first = given.float().argmax(dim=1)  # index of the first True; 0 when none
     rows = torch.arange(given.shape[0], device=given.device)
-    key = given_values[rows, first] * std + mean  # the keyframe encoding of that frame
-    beta = -key[:, 0]  # rotate by -phi_key so the keyframe faces +Z
+    key = given_values[rows, first] * std + mean  # the keyframe encoding of the anchor
+    beta = -key[:, 0]  # rotate by -phi_key so the anchor faces +Z
     sx, sz = key[:, 1], key[:, 3]
     c, s = torch.cos(beta)[:, None], torch.sin(beta)[:, None]
 
-    def move(norm: torch.Tensor, only: torch.Tensor) -> torch.Tensor:
+    def move(norm: torch.Tensor) -> torch.Tensor:
         raw = norm * std + mean
         dx, dz = raw[..., 1] - sx[:, None], raw[..., 3] - sz[:, None]
         # row vector (dx, 0, dz) @ R_y(beta), R_y(b) = [[c,0,s],[0,1,0],[-s,0,c]]
@@ -226,12 +227,9 @@ def canonicalize_to_first_given(motion: torch.Tensor, given_values: torch.Tensor
         moved[..., 0] = raw[..., 0] + beta[:, None]
         moved[..., 1] = dx * c - dz * s
         moved[..., 3] = dx * s + dz * c
-        out = (moved - mean) / std
-        keep = (~has)[:, None, None] | ~only[..., None]
-        return torch.where(keep, norm, out)
+        return (moved - mean) / std
 
-    valid = torch.ones_like(given)
-    return move(motion, valid), move(given_values, given)
+    return move(motion), move(given_values)
 
 
 class Trainer:

@@ -174,7 +174,8 @@ def test_prepare_given_frames_masked_and_pseudo_frames_replace_earlier_stages():
 def test_canonicalize_puts_the_first_given_frame_at_the_origin_facing_z():
     """The training transform is the service's keyframe transform: after it, the
     earliest given frame has yaw 0 and root XZ 0, the joints of every frame are moved
-    rigidly (distances between frames kept), and rows without a given frame are untouched."""
+    rigidly (distances between frames kept), and a row without a given frame is
+    anchored on its frame 0 the same way."""
     from pmg import motion as M
     from pmg.train import canonicalize_to_first_given
 
@@ -200,5 +201,9 @@ def test_canonicalize_puts_the_first_given_frame_at_the_origin_facing_z():
     np.testing.assert_allclose(d0, d1, atol=1e-4)
     np.testing.assert_allclose(M.pmg_to_joints(gout[[7, 20]]), j_after[[7, 20]], atol=1e-4)
     assert np.abs(j_after[7, 0, [0, 2]]).max() < 1e-4
-    torch.testing.assert_close(m2[1], norm[1])
-    torch.testing.assert_close(g2[1], gnorm[1])
+    out1 = m2[1].numpy() * std + mean
+    j1 = M.pmg_to_joints(out1)
+    assert np.abs(j1[0, 0, [0, 2]]).max() < 1e-4
+    assert abs(float(g2[1, 0, 0]) * std[0] + mean[0]) < 1e-5  # frame 0 faces +Z
+    np.testing.assert_allclose(np.linalg.norm(j1[:, 0] - j1[0, 0], axis=-1),
+                               np.linalg.norm(j_before[:, 0] - j_before[0, 0], axis=-1), atol=1e-4)
