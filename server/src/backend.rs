@@ -71,7 +71,9 @@ impl std::str::FromStr for Device {
             "cuda" | "gpu" => Ok(Device::Cuda { device_id: 0 }),
             _ => match s.strip_prefix("cuda:").map(str::parse::<i32>) {
                 Some(Ok(device_id)) if device_id >= 0 => Ok(Device::Cuda { device_id }),
-                _ => Err(format!("unknown device {s:?}: expected cpu, cuda or cuda:N")),
+                _ => Err(format!(
+                    "unknown device {s:?}: expected cpu, cuda or cuda:N"
+                )),
             },
         }
     }
@@ -465,7 +467,14 @@ fn open(
             .with_inter_threads(1)
             .map_err(ort_err)?;
     }
-    b.commit_from_file(path).map_err(ort_err)
+    b.commit_from_file(path).map_err(|e| match device {
+        Device::Cpu => ort_err(e),
+        // e.g. no GPU, or a CUDA/cuDNN library missing: say it is the device
+        Device::Cuda { .. } => BackendError::Device {
+            device,
+            message: format!("ONNX Runtime cannot create the session on {device}: {e}"),
+        },
+    })
 }
 
 impl Backend {
@@ -642,10 +651,20 @@ mod tests {
     fn devices_parse() {
         assert_eq!("cpu".parse::<Device>(), Ok(Device::Cpu));
         assert_eq!("CUDA".parse::<Device>(), Ok(Device::Cuda { device_id: 0 }));
-        assert_eq!("cuda:3".parse::<Device>(), Ok(Device::Cuda { device_id: 3 }));
+        assert_eq!(
+            "cuda:3".parse::<Device>(),
+            Ok(Device::Cuda { device_id: 3 })
+        );
         assert!("cuda:-1".parse::<Device>().is_err());
-        assert!("tpu".parse::<Device>().unwrap_err().contains("cpu, cuda or cuda:N"));
-        for d in [Device::Cpu, Device::Cuda { device_id: 0 }, Device::Cuda { device_id: 2 }] {
+        assert!("tpu"
+            .parse::<Device>()
+            .unwrap_err()
+            .contains("cpu, cuda or cuda:N"));
+        for d in [
+            Device::Cpu,
+            Device::Cuda { device_id: 0 },
+            Device::Cuda { device_id: 2 },
+        ] {
             assert_eq!(d.to_string().parse::<Device>(), Ok(d));
         }
     }

@@ -2,12 +2,14 @@
 //! `pmg generate` runs one request in-process and writes the result. Every
 //! flag can also be set by a `PMG_...` environment variable.
 
+use crate::api::auth::ApiKey;
 use crate::api::error::ApiError;
 use crate::api::types::GenerateResponse;
 use crate::api::validate::{self, Limits};
 use crate::api::{ApiConfig, Server, DEFAULT_BODY_LIMIT};
+use crate::backend::Device;
 use crate::bundle::{Bundle, LoadOptions};
-use crate::engine::{self, Engine, EngineConfig};
+use crate::engine::{self, Engine, EngineConfig, EngineHandle};
 use clap::{Args, Parser, Subcommand, ValueEnum};
 use std::net::{IpAddr, SocketAddr};
 use std::path::{Path, PathBuf};
@@ -58,6 +60,15 @@ pub struct ModelArgs {
     /// Run the int8 variants of the graphs that have one.
     #[arg(long, env = "PMG_INT8")]
     pub int8: bool,
+    /// Where the graphs run: cpu, cuda (GPU 0) or cuda:N. cuda needs the ONNX
+    /// Runtime library of the onnxruntime-gpu wheel; when the CUDA execution
+    /// provider cannot be used, start-up fails (there is no fallback to the CPU).
+    #[arg(long, env = "PMG_DEVICE", default_value = "cpu", value_parser = parse_device)]
+    pub device: Device,
+}
+
+fn parse_device(s: &str) -> Result<Device, String> {
+    s.parse()
 }
 
 #[derive(Debug, Args)]
@@ -76,9 +87,18 @@ pub struct ServeArgs {
     /// Jobs that may wait for the engine; more get 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "PMG_QUEUE_CAPACITY", default_value_t = 64)]
     pub queue_capacity: usize,
-    /// Jobs the engine steps together at most.
+    /// Jobs the engine steps together at most (each takes samples x 2 rows of a call).
     #[arg(long, env = "PMG_MAX_BATCH", default_value_t = 8)]
     pub max_batch: usize,
+    /// Padded cells of one denoiser call at most: rows (samples x 2 per job) x the
+    /// target frames of the largest stage among the jobs (0: no limit). A job
+    /// larger than this by itself runs alone.
+    #[arg(long, env = "PMG_MAX_BATCH_FRAMES", default_value_t = 0)]
+    pub max_batch_frames: usize,
+    /// Milliseconds a job may wait for more jobs to fill the batch before it starts
+    /// (0: start at the next step). More coalescing, more latency at low load.
+    #[arg(long, env = "PMG_MAX_QUEUE_DELAY_MS", default_value_t = 0)]
+    pub max_queue_delay_ms: u64,
     /// Largest request body (HTTP) or message (gRPC), bytes.
     #[arg(long, env = "PMG_BODY_LIMIT", default_value_t = DEFAULT_BODY_LIMIT)]
     pub body_limit: usize,
@@ -88,6 +108,25 @@ pub struct ServeArgs {
     /// Seconds to wait for in-flight requests on SIGTERM / Ctrl-C.
     #[arg(long, env = "PMG_DRAIN_TIMEOUT", default_value_t = 30)]
     pub drain_timeout: u64,
+    /// Require `Authorization: Bearer <KEY>` on /v1/* and gRPC MotionGenerator.
+    /// Prefer PMG_API_KEY or --api-key-file: a flag's value is visible to `ps`.
+    #[arg(
+        long,
+        env = "PMG_API_KEY",
+        hide_env_values = true,
+        conflicts_with = "api_key_file"
+    )]
+    pub api_key: Option<String>,
+    /// Read the API key from this file (surrounding whitespace removed).
+    #[arg(long, env = "PMG_API_KEY_FILE")]
+    pub api_key_file: Option<PathBuf>,
+    /// Allow browser requests from this origin (scheme://host[:port], or * for
+    /// any); repeatable, or comma-separated in the variable. No CORS without it.
+    #[arg(long = "cors-origin", env = "PMG_CORS_ORIGIN", value_delimiter = ',')]
+    pub cors_origins: Vec<String>,
+    /// Skip the warmup generation before readiness.
+    #[arg(long, env = "PMG_NO_WARMUP")]
+    pub no_warmup: bool,
 }
 
 #[derive(Debug, Args)]
@@ -173,19 +212,76 @@ fn engine_config(model: &ModelArgs, queue_capacity: usize, max_batch: usize) -> 
         intra_threads: model.threads,
         int8: model.int8,
         max_batch,
+        device: model.device,
+        ..EngineConfig::default()
     }
+}
+
+/// The API key from `--api-key` or `--api-key-file`, if any.
+fn api_key(args: &ServeArgs) -> Result<Option<ApiKey>, CliError> {
+    let text = match (&args.api_key, &args.api_key_file) {
+        (Some(_), Some(_)) => return Err(CliError::Failed(
+            "give the API key once: --api-key (PMG_API_KEY) or --api-key-file (PMG_API_KEY_FILE)"
+                .into(),
+        )),
+        (Some(key), None) => key.clone(),
+        (None, Some(path)) => std::fs::read_to_string(path).map_err(|e| {
+            CliError::Failed(format!(
+                "cannot read the API key file {}: {e}",
+                path.display()
+            ))
+        })?,
+        (None, None) => return Ok(None),
+    };
+    ApiKey::new(&text)
+        .map(Some)
+        .map_err(|e| CliError::Failed(format!("--api-key: {e}")))
+}
+
+/// Start the engine and warm it up (blocking).
+fn start_engine(
+    bundle: Arc<Bundle>,
+    cfg: EngineConfig,
+    warmup: bool,
+) -> Result<EngineHandle, String> {
+    let engine = Engine::start(bundle, cfg).map_err(|e| format!("cannot start the engine: {e}"))?;
+    if warmup {
+        match engine.warmup() {
+            Ok(w) => tracing::info!(
+                jobs = w.jobs,
+                rows = w.rows,
+                frames = w.frames,
+                ms = w.elapsed.as_secs_f64() * 1e3,
+                "warmup done"
+            ),
+            Err(e) => {
+                engine.abort();
+                return Err(format!("the warmup generation failed: {e}"));
+            }
+        }
+    }
+    Ok(engine)
 }
 
 /// `pmg serve`: bind first (liveness answers while the model loads), start
 /// the engine, serve until SIGTERM or Ctrl-C, then drain.
 pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
+    // Before anything slow, so that a signal during start-up is ours to handle.
+    let mut signals = Signals::new()
+        .map_err(|e| CliError::Failed(format!("cannot install the signal handlers: {e}")))?;
+    let api_key = api_key(&args)?;
     let bundle = Arc::new(load_bundle(&args.model)?);
     tracing::info!(model_id = bundle.model_id(), dir = %args.model.bundle.display(), "bundle loaded");
     let config = ApiConfig {
         body_limit: args.body_limit,
         request_timeout: Duration::from_secs(args.request_timeout),
         queue_capacity: args.queue_capacity,
+        api_key,
+        cors_origins: args.cors_origins.clone(),
     };
+    if config.api_key.is_some() {
+        tracing::info!("API key required on /v1/* and pmg.v1.MotionGenerator");
+    }
     let server = Server::bind(
         bundle.clone(),
         SocketAddr::new(args.host, args.port),
@@ -196,32 +292,40 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
     .map_err(|e| CliError::Failed(e.to_string()))?;
     let drain = Duration::from_secs(args.drain_timeout);
 
-    let cfg = engine_config(&args.model, args.queue_capacity, args.max_batch);
-    let starting = tokio::task::spawn_blocking(move || Engine::start(bundle, cfg));
+    let cfg = EngineConfig {
+        max_batch_frames: args.max_batch_frames,
+        max_queue_delay: Duration::from_millis(args.max_queue_delay_ms),
+        ..engine_config(&args.model, args.queue_capacity, args.max_batch)
+    };
+    let warmup = !args.no_warmup;
+    let starting = tokio::task::spawn_blocking(move || start_engine(bundle, cfg, warmup));
     tokio::select! {
         started = starting => {
             let engine = match started {
                 Ok(Ok(engine)) => engine,
-                Ok(Err(e)) => return stop_after(server, drain, format!("cannot start the engine: {e}")).await,
+                Ok(Err(e)) => return stop_after(server, drain, e).await,
                 Err(e) => return stop_after(server, drain, format!("the engine start-up panicked: {e}")).await,
             };
             server.set_ready(engine).await.map_err(|e| CliError::Failed(e.to_string()))?;
         }
-        _ = shutdown_signal() => {
-            tracing::info!("stopped while the engine was starting");
+        name = signals.recv() => {
+            tracing::info!("{name} while the engine was starting: stopping");
             return server.stop(drain).await.map_err(|e| CliError::Failed(e.to_string()));
         }
     }
 
-    shutdown_signal().await;
+    let name = signals.recv().await;
     tracing::info!(
+        signal = name,
         drain_s = drain.as_secs(),
-        "shutting down: draining in-flight requests"
+        "shutting down: not ready, draining in-flight requests"
     );
-    server
-        .stop(drain)
-        .await
-        .map_err(|e| CliError::Failed(e.to_string()))?;
+    tokio::select! {
+        stopped = server.stop(drain) => stopped.map_err(|e| CliError::Failed(e.to_string()))?,
+        again = signals.recv() => {
+            return Err(CliError::Failed(format!("{again} again: exiting without draining")));
+        }
+    }
     tracing::info!("stopped");
     Ok(())
 }
@@ -233,27 +337,44 @@ async fn stop_after(server: Server, drain: Duration, message: String) -> Result<
     Err(CliError::Failed(message))
 }
 
-/// Resolves on SIGTERM (what container runtimes send) or Ctrl-C.
-async fn shutdown_signal() {
-    let ctrl_c = async {
-        if tokio::signal::ctrl_c().await.is_err() {
-            std::future::pending::<()>().await;
-        }
-    };
+/// SIGTERM (what container runtimes send) and SIGINT (Ctrl-C), installed once.
+struct Signals {
     #[cfg(unix)]
-    let term = async {
-        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
-            Ok(mut s) => {
-                s.recv().await;
-            }
-            Err(_) => std::future::pending::<()>().await,
+    term: tokio::signal::unix::Signal,
+    #[cfg(unix)]
+    int: tokio::signal::unix::Signal,
+}
+
+impl Signals {
+    fn new() -> std::io::Result<Signals> {
+        #[cfg(unix)]
+        {
+            use tokio::signal::unix::{signal, SignalKind};
+            Ok(Signals {
+                term: signal(SignalKind::terminate())?,
+                int: signal(SignalKind::interrupt())?,
+            })
         }
-    };
-    #[cfg(not(unix))]
-    let term = std::future::pending::<()>();
-    tokio::select! {
-        _ = ctrl_c => {}
-        _ = term => {}
+        #[cfg(not(unix))]
+        Ok(Signals {})
+    }
+
+    /// The next signal's name.
+    async fn recv(&mut self) -> &'static str {
+        #[cfg(unix)]
+        {
+            tokio::select! {
+                _ = self.term.recv() => "SIGTERM",
+                _ = self.int.recv() => "SIGINT",
+            }
+        }
+        #[cfg(not(unix))]
+        {
+            if tokio::signal::ctrl_c().await.is_err() {
+                std::future::pending::<()>().await;
+            }
+            "Ctrl-C"
+        }
     }
 }
 
@@ -435,6 +556,47 @@ mod tests {
         };
         assert!(s.model.int8);
         assert_eq!((s.port, s.grpc_port, s.body_limit), (0, 0, 1024));
+    }
+
+    #[test]
+    fn serving_flags_parse() {
+        let cli = Cli::try_parse_from([
+            "pmg",
+            "serve",
+            "--bundle",
+            "b",
+            "--max-batch-frames",
+            "4096",
+            "--max-queue-delay-ms",
+            "15",
+            "--device",
+            "cuda:1",
+            "--cors-origin",
+            "https://a.example",
+            "--cors-origin",
+            "https://b.example",
+            "--api-key",
+            "k",
+            "--no-warmup",
+        ])
+        .unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!("not serve")
+        };
+        assert_eq!((s.max_batch_frames, s.max_queue_delay_ms), (4096, 15));
+        assert_eq!(s.model.device, Device::Cuda { device_id: 1 });
+        assert_eq!(s.cors_origins, ["https://a.example", "https://b.example"]);
+        assert!(s.no_warmup);
+        assert!(api_key(&s).unwrap().is_some());
+
+        let defaults = Cli::try_parse_from(["pmg", "serve", "--bundle", "b"]).unwrap();
+        let Command::Serve(d) = defaults.command else {
+            panic!("not serve")
+        };
+        assert_eq!((d.max_batch_frames, d.max_queue_delay_ms), (0, 0));
+        assert_eq!(d.model.device, Device::Cpu);
+        assert!(d.cors_origins.is_empty() && !d.no_warmup);
+        assert!(Cli::try_parse_from(["pmg", "serve", "--bundle", "b", "--device", "tpu"]).is_err());
     }
 
     #[test]

@@ -11,7 +11,12 @@ fn main() -> ExitCode {
     match args.command {
         Command::Serve(serve) => {
             let outcome = match tokio::runtime::Runtime::new() {
-                Ok(runtime) => runtime.block_on(cli::serve(serve)),
+                Ok(runtime) => {
+                    let outcome = runtime.block_on(cli::serve(serve));
+                    // A start-up still loading the model must not hold the exit.
+                    runtime.shutdown_timeout(std::time::Duration::from_secs(1));
+                    outcome
+                }
                 Err(e) => Err(cli::CliError::Failed(format!(
                     "cannot start the tokio runtime: {e}"
                 ))),

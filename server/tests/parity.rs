@@ -78,6 +78,7 @@ fn load() -> (Arc<Bundle>, Backend) {
             ort_dylib: Some(dylib),
             intra_threads: 1,
             int8: false,
+            ..BackendConfig::default()
         },
     )
     .expect("sessions open");
@@ -483,6 +484,7 @@ fn engine_thread_serves_cancels_and_pushes_back() {
             intra_threads: 1,
             int8: false,
             max_batch: 4,
+            ..EngineConfig::default()
         },
     )
     .expect("engine starts");
@@ -496,6 +498,7 @@ fn engine_thread_serves_cancels_and_pushes_back() {
             ort_dylib: Some(ort_dylib()),
             intra_threads: 1,
             int8: false,
+            ..BackendConfig::default()
         },
     )
     .unwrap();
@@ -642,6 +645,7 @@ fn int8_variants_run_close_to_fp32() {
             ort_dylib: Some(ort_dylib()),
             intra_threads: 1,
             int8: true,
+            ..BackendConfig::default()
         },
     )
     .expect("int8 sessions open");

@@ -13,12 +13,13 @@ use std::time::Duration;
 pub const RETRY_AFTER_SECS: u64 = 1;
 
 /// Every value of the body's `type`, for the OpenAPI document.
-pub const ERROR_KINDS: [&str; 12] = [
+pub const ERROR_KINDS: [&str; 13] = [
     "invalid_request",
     "malformed_json",
     "schema_mismatch",
     "payload_too_large",
     "unsupported_media_type",
+    "unauthorized",
     "overloaded",
     "not_ready",
     "shutting_down",
@@ -50,6 +51,9 @@ pub enum ApiError {
     PayloadTooLarge { limit: usize },
     #[error("{message}")]
     UnsupportedMediaType { message: String },
+    /// The server has an API key and the request did not carry it.
+    #[error("{message}")]
+    Unauthorized { message: String },
     #[error("the generation queue is full; retry after {RETRY_AFTER_SECS} s")]
     Overloaded,
     #[error("the model is still loading")]
@@ -89,6 +93,7 @@ impl ApiError {
             ApiError::Schema { .. } => "schema_mismatch",
             ApiError::PayloadTooLarge { .. } => "payload_too_large",
             ApiError::UnsupportedMediaType { .. } => "unsupported_media_type",
+            ApiError::Unauthorized { .. } => "unauthorized",
             ApiError::Overloaded => "overloaded",
             ApiError::NotReady => "not_ready",
             ApiError::ShuttingDown => "shutting_down",
@@ -113,6 +118,7 @@ impl ApiError {
             ApiError::Schema { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
+            ApiError::Unauthorized { .. } => StatusCode::UNAUTHORIZED,
             ApiError::Overloaded => StatusCode::TOO_MANY_REQUESTS,
             ApiError::NotReady | ApiError::ShuttingDown => StatusCode::SERVICE_UNAVAILABLE,
             ApiError::DeadlineExceeded { .. } => StatusCode::GATEWAY_TIMEOUT,
@@ -132,6 +138,7 @@ impl ApiError {
             ApiError::PayloadTooLarge { .. } | ApiError::Overloaded => {
                 tonic::Code::ResourceExhausted
             }
+            ApiError::Unauthorized { .. } => tonic::Code::Unauthenticated,
             ApiError::NotReady | ApiError::ShuttingDown => tonic::Code::Unavailable,
             ApiError::DeadlineExceeded { .. } => tonic::Code::DeadlineExceeded,
             ApiError::NotFound { .. } => tonic::Code::NotFound,
@@ -149,6 +156,7 @@ impl ApiError {
             | ApiError::UnsupportedMediaType { .. }
             | ApiError::NotFound { .. }
             | ApiError::MethodNotAllowed => "invalid",
+            ApiError::Unauthorized { .. } => "unauthorized",
             ApiError::Overloaded => "overloaded",
             ApiError::NotReady | ApiError::ShuttingDown => "unavailable",
             ApiError::DeadlineExceeded { .. } => "timeout",
@@ -204,6 +212,12 @@ impl IntoResponse for ApiError {
                 .headers_mut()
                 .insert(header::RETRY_AFTER, HeaderValue::from(RETRY_AFTER_SECS));
         }
+        if matches!(self, ApiError::Unauthorized { .. }) {
+            response.headers_mut().insert(
+                header::WWW_AUTHENTICATE,
+                HeaderValue::from_static(r#"Bearer realm="pmg""#),
+            );
+        }
         response
     }
 }
@@ -251,6 +265,13 @@ mod tests {
                 tonic::Code::DeadlineExceeded,
             ),
             (ApiError::internal("boom"), 500, tonic::Code::Internal),
+            (
+                ApiError::Unauthorized {
+                    message: "m".into(),
+                },
+                401,
+                tonic::Code::Unauthenticated,
+            ),
             (
                 ApiError::PayloadTooLarge { limit: 10 },
                 413,

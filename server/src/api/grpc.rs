@@ -2,6 +2,7 @@
 //! server-streaming `GenerateStream`. Requests are mapped onto the same
 //! `GenerateBody` the HTTP API parses, so validation is shared.
 
+use super::auth::{self, ApiKey};
 use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
@@ -35,10 +36,38 @@ pub struct GrpcApi {
     app: Arc<AppState>,
 }
 
-/// The service, with the message size limit set to the body limit.
-pub fn service(app: Arc<AppState>) -> MotionGeneratorServer<GrpcApi> {
+/// Checks the `authorization: Bearer <key>` metadata when the server has a key
+/// (before the message is decoded): UNAUTHENTICATED otherwise.
+#[derive(Clone)]
+pub struct KeyCheck {
+    key: Option<ApiKey>,
+}
+
+impl tonic::service::Interceptor for KeyCheck {
+    fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
+        let given = request
+            .metadata()
+            .get("authorization")
+            .map(|v| v.as_bytes());
+        match auth::authorize(self.key.as_ref(), given, "grpc") {
+            Ok(()) => Ok(request),
+            Err(err) => Err(err.to_status()),
+        }
+    }
+}
+
+pub type Service =
+    tonic::service::interceptor::InterceptedService<MotionGeneratorServer<GrpcApi>, KeyCheck>;
+
+/// The service, with the message size limit set to the body limit (a larger
+/// message is refused with OUT_OF_RANGE) and the API key check.
+pub fn service(app: Arc<AppState>) -> Service {
     let limit = app.config.body_limit;
-    MotionGeneratorServer::new(GrpcApi { app }).max_decoding_message_size(limit)
+    let key = KeyCheck {
+        key: app.config.api_key.clone(),
+    };
+    let server = MotionGeneratorServer::new(GrpcApi { app }).max_decoding_message_size(limit);
+    tonic::service::interceptor::InterceptedService::new(server, key)
 }
 
 type EventStream =
@@ -50,7 +79,7 @@ impl MotionGenerator for GrpcApi {
         &self,
         request: Request<proto::GenerateRequest>,
     ) -> Result<Response<proto::GenerateResponse>, Status> {
-        let (id, mut observer) = start(&request);
+        let (id, mut observer) = start(&self.app, &request);
         let span = observer.span().clone();
         let outcome = async {
             let mut job = self.prepare(request, &observer).await?;
@@ -77,7 +106,7 @@ impl MotionGenerator for GrpcApi {
         &self,
         request: Request<proto::GenerateRequest>,
     ) -> Result<Response<EventStream>, Status> {
-        let (id, mut observer) = start(&request);
+        let (id, mut observer) = start(&self.app, &request);
         let span = observer.span().clone();
         let mut job = match self
             .prepare(request, &observer)
@@ -119,13 +148,13 @@ impl MotionGenerator for GrpcApi {
     }
 }
 
-fn start<T>(request: &Request<T>) -> (String, RequestObserver) {
+fn start<T>(app: &AppState, request: &Request<T>) -> (String, RequestObserver) {
     let given = request
         .metadata()
         .get("x-request-id")
         .and_then(|v| v.to_str().ok());
     let id = request_id(given);
-    let observer = RequestObserver::start("grpc", &id);
+    let observer = app.observe("grpc", &id);
     (id, observer)
 }
 
@@ -152,7 +181,7 @@ impl GrpcApi {
                 .min(self.app.config.request_timeout),
             None => self.app.config.request_timeout,
         };
-        pipeline::submit(engine, body, Deadline::after(budget)).await
+        pipeline::submit(engine, body, Deadline::after(budget), self.app.accepted()).await
     }
 }
 

@@ -6,6 +6,7 @@
 //! a wrong field type all get the same structured error body as a rule
 //! violation.
 
+use super::auth;
 use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
@@ -15,8 +16,9 @@ use super::AppState;
 use crate::metrics::METRICS;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, State};
-use axum::http::{header, HeaderMap, HeaderValue, StatusCode};
+use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::http::{header, HeaderMap, HeaderName, HeaderValue, Method, StatusCode};
+use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
 use axum::response::{IntoResponse, Response};
 use axum::routing::{get, post};
@@ -24,15 +26,28 @@ use axum::{Json, Router};
 use futures::Stream;
 use std::convert::Infallible;
 use std::sync::Arc;
+use std::time::Duration;
+use tower_http::cors::{AllowOrigin, CorsLayer};
 use tracing::Instrument;
 
 pub const REQUEST_ID: &str = "x-request-id";
 
+/// The routes. `/v1/*` sit behind the API key when one is set; health,
+/// readiness, metrics and the OpenAPI document never do. CORS, when origins are
+/// given, wraps everything (so preflights are answered before the key check).
 pub fn router(state: Arc<AppState>) -> Router {
     let body_limit = state.config.body_limit;
-    Router::new()
+    let cors = cors_layer(&state.config.cors_origins).unwrap_or_else(|e| {
+        // Server::bind checks the origins first, so this is not reached
+        tracing::error!("CORS disabled: {e}");
+        None
+    });
+    let v1 = Router::new()
         .route("/v1/generate", post(generate))
         .route("/v1/model", get(model))
+        .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+    let router = Router::new()
+        .merge(v1)
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -40,7 +55,79 @@ pub fn router(state: Arc<AppState>) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(body_limit))
-        .with_state(state)
+        .with_state(state);
+    match cors {
+        Some(cors) => router.layer(cors),
+        None => router,
+    }
+}
+
+/// `Authorization: Bearer <key>` when the server has a key: 401 with the JSON
+/// error body and `WWW-Authenticate: Bearer` otherwise.
+async fn require_key(State(app): State<Arc<AppState>>, request: Request, next: Next) -> Response {
+    let checked = auth::authorize(
+        app.config.api_key.as_ref(),
+        request
+            .headers()
+            .get(header::AUTHORIZATION)
+            .map(HeaderValue::as_bytes),
+        "http",
+    );
+    match checked {
+        Ok(()) => next.run(request).await,
+        Err(err) => {
+            tracing::info!(path = %request.uri().path(), "request refused: {err}");
+            err.into_response()
+        }
+    }
+}
+
+/// The CORS layer for `origins` (`None` when empty: no CORS headers, so browsers
+/// on other origins cannot read the answers). `*` allows any origin. Origins are
+/// `scheme://host[:port]`, exactly as browsers send them.
+pub fn cors_layer(origins: &[String]) -> Result<Option<CorsLayer>, String> {
+    if origins.is_empty() {
+        return Ok(None);
+    }
+    let allow = if origins.iter().any(|o| o.trim() == "*") {
+        if origins.len() > 1 {
+            return Err("--cors-origin '*' allows every origin: give it alone".into());
+        }
+        AllowOrigin::any()
+    } else {
+        let values = origins
+            .iter()
+            .map(|o| {
+                let o = o.trim();
+                let rest = o
+                    .strip_prefix("https://")
+                    .or_else(|| o.strip_prefix("http://"));
+                match rest {
+                    Some(host) if !host.is_empty() && !host.contains('/') => {
+                        HeaderValue::from_str(o).map_err(|e| format!("--cors-origin {o:?}: {e}"))
+                    }
+                    _ => Err(format!(
+                        "--cors-origin {o:?} is not an origin: expected scheme://host[:port] \
+                         (http or https, no path or trailing slash) or *"
+                    )),
+                }
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        AllowOrigin::list(values)
+    };
+    Ok(Some(
+        CorsLayer::new()
+            .allow_origin(allow)
+            .allow_methods([Method::GET, Method::POST])
+            .allow_headers([
+                header::CONTENT_TYPE,
+                header::AUTHORIZATION,
+                header::ACCEPT,
+                HeaderName::from_static(REQUEST_ID),
+            ])
+            .expose_headers([HeaderName::from_static(REQUEST_ID), header::RETRY_AFTER])
+            .max_age(Duration::from_secs(600)),
+    ))
 }
 
 async fn generate(
@@ -49,7 +136,7 @@ async fn generate(
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let id = request_id(headers.get(REQUEST_ID).and_then(|v| v.to_str().ok()));
-    let mut observer = RequestObserver::start("http", &id);
+    let mut observer = app.observe("http", &id);
     let span = observer.span().clone();
     let mut response = match prepare(&app, &headers, body, &observer)
         .instrument(span.clone())
@@ -109,7 +196,7 @@ async fn prepare(
     observer.describe(&body);
     let engine = app.engine()?;
     let deadline = Deadline::after(app.config.request_timeout);
-    pipeline::submit(engine, body, deadline).await
+    pipeline::submit(engine, body, deadline, app.accepted()).await
 }
 
 fn check_content_type(headers: &HeaderMap) -> Result<(), ApiError> {

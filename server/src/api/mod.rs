@@ -3,10 +3,13 @@
 //! observability, response types and the OpenAPI document).
 //!
 //! Life cycle of a `Server`: `bind` opens both ports and serves liveness at
-//! once; `set_ready` hands it the started engine (readiness true, gRPC health
-//! SERVING); `begin_shutdown` flips readiness off and refuses new work;
-//! `stop` waits for in-flight requests, then stops the engine.
+//! once; `set_ready` hands it the started (and warmed) engine: readiness true,
+//! gRPC health SERVING, `pmg_ready` 1; `begin_shutdown` flips readiness off and
+//! refuses new work (503 `shutting_down`); `stop` keeps both ports open while
+//! the requests in flight finish (up to the drain timeout, after which the
+//! engine drops what is left), then closes them and stops the engine.
 
+pub mod auth;
 pub mod error;
 pub mod grpc;
 pub mod http;
@@ -18,9 +21,11 @@ pub mod validate;
 
 use crate::bundle::Bundle;
 use crate::engine::EngineHandle;
+use crate::metrics::METRICS;
+use auth::ApiKey;
 use error::ApiError;
 use std::net::SocketAddr;
-use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 use tokio::net::TcpListener;
@@ -41,6 +46,10 @@ pub struct ApiConfig {
     pub request_timeout: Duration,
     /// Engine queue capacity, reported by `GET /v1/model`.
     pub queue_capacity: usize,
+    /// When set, `/v1/*` and `pmg.v1.MotionGenerator` require `Bearer <key>`.
+    pub api_key: Option<ApiKey>,
+    /// Origins allowed by CORS (`*`: any); empty: no CORS headers at all.
+    pub cors_origins: Vec<String>,
 }
 
 impl Default for ApiConfig {
@@ -49,9 +58,16 @@ impl Default for ApiConfig {
             body_limit: DEFAULT_BODY_LIMIT,
             request_timeout: Duration::from_secs(300),
             queue_capacity: 64,
+            api_key: None,
+            cors_origins: Vec::new(),
         }
     }
 }
+
+/// After the drain timeout, how long the handlers get to answer the requests
+/// the engine dropped, and then how long connections get to close.
+const ANSWER_GRACE: Duration = Duration::from_secs(2);
+const CLOSE_GRACE: Duration = Duration::from_secs(5);
 
 /// What every handler shares.
 pub struct AppState {
@@ -59,6 +75,10 @@ pub struct AppState {
     pub config: ApiConfig,
     engine: OnceLock<EngineHandle>,
     shutting_down: AtomicBool,
+    /// Generation requests accepted by the engine and not yet answered (HTTP
+    /// and gRPC; streams until they end). Requests refused on arrival (503,
+    /// 4xx) do not count, so a flood of them cannot hold a drain open.
+    active: Arc<AtomicUsize>,
     health: HealthReporter,
     /// Built once: both depend only on the bundle and the config.
     model_info: serde_json::Value,
@@ -76,6 +96,24 @@ impl AppState {
             Some(engine) if engine.is_shutting_down() => Err(ApiError::ShuttingDown),
             Some(engine) => Ok(engine),
         }
+    }
+
+    /// Accepted generation requests not yet answered (what a shutdown drains).
+    pub fn active_requests(&self) -> usize {
+        self.active.load(Ordering::SeqCst)
+    }
+
+    pub(crate) fn observe(
+        &self,
+        protocol: &'static str,
+        request_id: &str,
+    ) -> observe::RequestObserver {
+        observe::RequestObserver::start(protocol, request_id)
+    }
+
+    /// A guard counting one accepted request until it is dropped.
+    pub(crate) fn accepted(&self) -> pipeline::Accepted {
+        pipeline::Accepted::new(self.active.clone())
     }
 
     async fn set_health(&self, status: ServingStatus) {
@@ -106,6 +144,8 @@ pub enum ServeError {
     Serve(&'static str, String),
     #[error("the engine was set twice")]
     AlreadyReady,
+    #[error("{0}")]
+    Config(String),
 }
 
 /// Both servers, running on the current tokio runtime.
@@ -126,6 +166,7 @@ impl Server {
         grpc_addr: SocketAddr,
         config: ApiConfig,
     ) -> Result<Server, ServeError> {
+        http::cors_layer(&config.cors_origins).map_err(ServeError::Config)?;
         let bind = |addr: SocketAddr| async move {
             TcpListener::bind(addr)
                 .await
@@ -148,6 +189,7 @@ impl Server {
             config,
             engine: OnceLock::new(),
             shutting_down: AtomicBool::new(false),
+            active: Arc::new(AtomicUsize::new(0)),
             health,
         });
         state.set_health(ServingStatus::NotServing).await;
@@ -210,38 +252,80 @@ impl Server {
             .map_err(|_| ServeError::AlreadyReady)?;
         if !self.state.shutting_down.load(Ordering::SeqCst) {
             self.state.set_health(ServingStatus::Serving).await;
+            METRICS.ready.set(1);
             tracing::info!("ready");
         }
         Ok(())
     }
 
-    /// Readiness false, gRPC health NOT_SERVING, new generation requests 503;
-    /// requests already accepted go on.
+    /// Readiness false, gRPC health NOT_SERVING, `pmg_ready` 0, new generation
+    /// requests 503 `shutting_down`; requests already accepted go on.
     pub async fn begin_shutdown(&self) {
         self.state.shutting_down.store(true, Ordering::SeqCst);
+        METRICS.ready.set(0);
         self.state.set_health(ServingStatus::NotServing).await;
+        if let Some(engine) = self.state.engine.get() {
+            // no new jobs; queued and running ones finish
+            engine.shutdown();
+        }
     }
 
-    /// Shuts down: stops accepting connections, waits up to `drain` for
-    /// in-flight requests, then stops the engine and waits for its thread.
+    /// Waits until no generation request is in flight, or `until`; true when none is.
+    async fn wait_idle(&self, until: tokio::time::Instant) -> bool {
+        loop {
+            if self.state.active_requests() == 0 {
+                return true;
+            }
+            if tokio::time::Instant::now() >= until {
+                return false;
+            }
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        }
+    }
+
+    /// Shuts down. Readiness goes false at once, but both ports stay open while
+    /// the requests in flight finish (probes read 503, new requests get 503
+    /// `shutting_down`), for up to `drain`. Whatever is still running then is
+    /// dropped by the engine (its clients get `shutting_down`). Then the ports
+    /// close and the engine thread is joined.
     pub async fn stop(self, drain: Duration) -> Result<(), ServeError> {
         self.begin_shutdown().await;
+        let engine = self.state.engine.get().cloned();
+        let in_flight = self.state.active_requests();
+        let drained = self.wait_idle(tokio::time::Instant::now() + drain).await;
+        if drained {
+            if in_flight > 0 {
+                tracing::info!(requests = in_flight, "drained: no request in flight");
+            }
+        } else {
+            tracing::warn!(
+                requests = self.state.active_requests(),
+                "requests still running after the drain timeout of {drain:?}; dropping them"
+            );
+            if let Some(engine) = &engine {
+                engine.abort();
+            }
+            self.wait_idle(tokio::time::Instant::now() + ANSWER_GRACE)
+                .await;
+        }
         let _ = self.stop.send(true);
         let mut outcome = Ok(());
-        let deadline = tokio::time::Instant::now() + drain;
+        let close_by = tokio::time::Instant::now() + CLOSE_GRACE;
         for (name, task) in self.tasks {
             let abort = task.abort_handle();
-            match tokio::time::timeout_at(deadline, task).await {
+            match tokio::time::timeout_at(close_by, task).await {
                 Ok(Ok(Ok(()))) => {}
                 Ok(Ok(Err(e))) => outcome = Err(ServeError::Serve(name, e)),
                 Ok(Err(e)) => outcome = Err(ServeError::Serve(name, e.to_string())),
                 Err(_) => {
-                    tracing::warn!("{name} requests still running after {drain:?}; dropping them");
+                    tracing::warn!(
+                        "{name} connections still open after {CLOSE_GRACE:?}; closing them"
+                    );
                     abort.abort();
                 }
             }
         }
-        if let Some(engine) = self.state.engine.get().cloned() {
+        if let Some(engine) = engine {
             engine.shutdown();
             let _ = tokio::task::spawn_blocking(move || engine.join()).await;
         }
@@ -288,6 +372,7 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "body_limit_bytes": config.body_limit,
             "request_timeout_ms": config.request_timeout.as_millis() as u64,
             "queue_capacity": config.queue_capacity,
+            "api_key_required": config.api_key.is_some(),
         },
         "text_encoder": {
             "kind": m.text_encoder.kind,

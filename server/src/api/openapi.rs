@@ -340,7 +340,8 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                             "max_joint_spread_m": {"type": "number"},
                             "body_limit_bytes": {"type": "integer"},
                             "request_timeout_ms": {"type": "integer"},
-                            "queue_capacity": {"type": "integer"}
+                            "queue_capacity": {"type": "integer"},
+                            "api_key_required": {"type": "boolean", "description": "Whether /v1/* needs `Authorization: Bearer <key>`."}
                         }
                     },
                     "text_encoder": {
@@ -364,5 +365,21 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
         }),
     );
     doc["components"] = json!({ "schemas": schemas });
+    if config.api_key.is_some() {
+        // Documented only when this server has a key: then every /v1 operation needs it.
+        doc["components"]["securitySchemes"] = json!({
+            "bearer": {"type": "http", "scheme": "bearer", "description": "The server's API key (--api-key)."}
+        });
+        let unauthorized = json!({
+            "description": "No API key, or a wrong one (type `unauthorized`).",
+            "headers": {"WWW-Authenticate": {"schema": {"type": "string"}, "description": "`Bearer realm=\"pmg\"`"}},
+            "content": {"application/json": {"schema": {"$ref": "#/components/schemas/Error"}}}
+        });
+        for (path, method) in [("/v1/generate", "post"), ("/v1/model", "get")] {
+            let op = &mut doc["paths"][path][method];
+            op["security"] = json!([{"bearer": []}]);
+            op["responses"]["401"] = unauthorized.clone();
+        }
+    }
     doc
 }

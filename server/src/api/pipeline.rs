@@ -4,8 +4,10 @@
 
 use super::error::ApiError;
 use super::validate::{self, GenerateBody, Limits};
-use crate::engine::{EngineHandle, SubmitError};
+use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
 use crate::job::{GenerateResult, JobEvent, StageUpdate};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
@@ -17,6 +19,24 @@ pub struct Submitted {
     pub frames: usize,
     pub fps: f64,
     pub deadline: Deadline,
+    engine: EngineHandle,
+    _accepted: Accepted,
+}
+
+/// Counts one accepted request in the server's in-flight count while it lives.
+pub struct Accepted(Arc<AtomicUsize>);
+
+impl Accepted {
+    pub fn new(count: Arc<AtomicUsize>) -> Accepted {
+        count.fetch_add(1, Ordering::SeqCst);
+        Accepted(count)
+    }
+}
+
+impl Drop for Accepted {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::SeqCst);
+    }
 }
 
 /// When a request must be finished by; `budget` is for the error message.
@@ -45,10 +65,13 @@ pub enum Progress {
 }
 
 /// Validates `body` against the engine's bundle and queues it.
+/// `accepted` ends up in the returned job, which holds it until the request is
+/// answered or dropped.
 pub async fn submit(
     engine: &EngineHandle,
     body: GenerateBody,
     deadline: Deadline,
+    accepted: Accepted,
 ) -> Result<Submitted, ApiError> {
     let bundle = engine.bundle().clone();
     // Tokenizing a text near the body limit takes real CPU time: keep it off
@@ -65,21 +88,30 @@ pub async fn submit(
 
     let want_joints = validated.want_joints;
     let frames = validated.request.frames;
-    let events = engine.submit(validated.request).map_err(|e| match e {
-        SubmitError::QueueFull => ApiError::Overloaded,
-        SubmitError::ShuttingDown => ApiError::ShuttingDown,
-        // The engine's own guard; validation should have caught it first.
-        SubmitError::Invalid(message) => ApiError::Invalid {
-            field: None,
-            message,
-        },
-    })?;
+    let options = SubmitOptions {
+        noise: None,
+        // the engine drops the job itself once the deadline has passed
+        deadline: Some(deadline.at.into_std()),
+    };
+    let events = engine
+        .submit_with_options(validated.request, options)
+        .map_err(|e| match e {
+            SubmitError::QueueFull => ApiError::Overloaded,
+            SubmitError::ShuttingDown => ApiError::ShuttingDown,
+            // The engine's own guard; validation should have caught it first.
+            SubmitError::Invalid(message) => ApiError::Invalid {
+                field: None,
+                message,
+            },
+        })?;
     Ok(Submitted {
         events,
         want_joints,
         frames,
         fps: engine.bundle().manifest.motion.fps,
         deadline,
+        engine: engine.clone(),
+        _accepted: accepted,
     })
 }
 
@@ -95,6 +127,12 @@ impl Submitted {
             Ok(Some(JobEvent::Failed(message))) => {
                 Err(ApiError::internal(format!("generation failed: {message}")))
             }
+            // The engine dropped the job: its deadline passed (the engine noticed
+            // first), or a shutdown ran out of drain time.
+            Ok(None) if Instant::now() >= self.deadline.at => Err(ApiError::DeadlineExceeded {
+                after: self.deadline.budget,
+            }),
+            Ok(None) if self.engine.is_shutting_down() => Err(ApiError::ShuttingDown),
             Ok(None) => Err(ApiError::internal(
                 "the engine stopped before the job finished",
             )),

@@ -8,6 +8,7 @@
 //! neighbours. A failed call fails only the jobs that were in it.
 
 use std::collections::HashMap;
+use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::Instant;
 
@@ -16,7 +17,8 @@ use crate::bundle::Bundle;
 use crate::metrics::METRICS;
 use crate::unipc;
 
-use super::job::{Job, Phase, UncondText};
+use super::job::{End, Footprint, Job, Phase, UncondText};
+use super::Counters;
 
 pub(crate) struct Batcher {
     bundle: Arc<Bundle>,
@@ -31,10 +33,11 @@ pub(crate) struct Batcher {
     /// Jobs finished or gone in the last tick (kept when `keep_done`, for run_single).
     pub done: Vec<Job>,
     keep_done: bool,
+    stats: Arc<Counters>,
 }
 
 impl Batcher {
-    pub(crate) fn new(bundle: Arc<Bundle>, keep_done: bool) -> Batcher {
+    pub(crate) fn new(bundle: Arc<Bundle>, keep_done: bool, stats: Arc<Counters>) -> Batcher {
         let unipc_cfg = bundle.manifest.unipc_config();
         Batcher {
             bundle,
@@ -48,6 +51,7 @@ impl Batcher {
             den_out: Vec::new(),
             done: Vec::new(),
             keep_done,
+            stats,
         }
     }
 
@@ -85,6 +89,9 @@ impl Batcher {
 
     pub(crate) fn push(&mut self, mut job: Job) {
         job.mark_admitted(Instant::now());
+        METRICS.engine_jobs.inc();
+        self.stats.admitted.fetch_add(1, Relaxed);
+        self.stats.running.fetch_add(1, Relaxed);
         self.jobs.push(job);
     }
 
@@ -92,13 +99,29 @@ impl Batcher {
         self.jobs.is_empty()
     }
 
+    /// What the running jobs cost in a denoiser call (for admission).
+    pub(crate) fn footprints(&self) -> Vec<Footprint> {
+        self.jobs
+            .iter()
+            .filter(|j| j.phase != Phase::Gone)
+            .map(Job::footprint)
+            .collect()
+    }
+
+    /// Count a job that left the engine.
+    fn left(&mut self, job: &Job) {
+        METRICS.engine_jobs.dec();
+        self.stats.running.fetch_sub(1, Relaxed);
+        self.stats.record_end(job.end);
+    }
+
     /// One tick. Returns the number of denoiser rows run.
     pub(crate) fn tick(&mut self, backend: &mut Backend) -> usize {
-        // cancelled jobs leave before any work is spent on them
+        // jobs whose client left or whose deadline passed go before any work
+        // is spent on them
+        let now = Instant::now();
         for j in &mut self.jobs {
-            if j.phase != Phase::Gone && j.sink.is_closed() {
-                j.cancel();
-            }
+            j.drop_if_left(now);
         }
         if self
             .jobs
@@ -124,6 +147,9 @@ impl Batcher {
         let (gone, keep): (Vec<Job>, Vec<Job>) =
             self.jobs.drain(..).partition(|j| j.phase == Phase::Gone);
         self.jobs = keep;
+        for j in &gone {
+            self.left(j);
+        }
         if self.keep_done {
             self.done.extend(gone);
         }
@@ -243,6 +269,7 @@ impl Batcher {
         let res = backend.denoise(&self.den_in, &mut self.den_out);
         METRICS.step_seconds.observe(t0.elapsed().as_secs_f64());
         METRICS.batch_size.observe(idx.len() as f64);
+        self.stats.record_call(idx.len(), b, b * g);
         match res {
             Ok(()) => {
                 for (&i, &r0) in idx.iter().zip(&offsets) {
@@ -260,13 +287,27 @@ impl Batcher {
         b
     }
 
-    /// Fail every job still here (engine shutting down after a panic).
+    /// Fail every job still here (after a panic in a tick).
     pub(crate) fn fail_all(&mut self, message: &str) {
-        for j in &mut self.jobs {
+        let mut jobs = std::mem::take(&mut self.jobs);
+        for j in &mut jobs {
             if j.phase != Phase::Gone {
                 j.fail(message.to_string());
             }
+            self.left(j);
         }
-        self.jobs.clear();
+    }
+
+    /// Drop every job without an answer: their receivers see the channel close
+    /// (the front ends report the shutdown).
+    pub(crate) fn abort_all(&mut self) {
+        let mut jobs = std::mem::take(&mut self.jobs);
+        for j in &mut jobs {
+            if j.phase != Phase::Gone {
+                j.phase = Phase::Gone;
+                j.end = Some(End::Failed);
+            }
+            self.left(j);
+        }
     }
 }

@@ -85,6 +85,26 @@ pub(crate) struct UncondText {
     pub len: usize,
 }
 
+/// How a job left the engine.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum End {
+    Done,
+    Failed,
+    /// Its client went away.
+    Cancelled,
+    /// Its deadline passed.
+    Expired,
+}
+
+/// What a job costs in a denoiser call: its rows (`samples x branches`) and the
+/// target slots of its largest stage. A call's cost is `sum(rows) x max(slots)`
+/// (every row is padded to the call's largest stage).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub(crate) struct Footprint {
+    pub rows: usize,
+    pub slots: usize,
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub(crate) enum Phase {
     /// Needs its text encoded.
@@ -138,6 +158,10 @@ pub(crate) struct Job {
     stage_ms: Vec<f64>,
     trace: Option<Trace>,
     x0: Vec<f32>,
+    /// When the request gives up; the engine drops the job at its next step after it.
+    pub deadline: Option<Instant>,
+    /// Set when the job leaves (phase `Gone`).
+    pub end: Option<End>,
 }
 
 /// Engine-side checks of a request (the front ends validate first; these keep a bad
@@ -277,7 +301,37 @@ impl Job {
             stage_ms: Vec::new(),
             trace,
             x0: Vec::new(),
+            deadline: None,
+            end: None,
         })
+    }
+
+    pub(crate) fn submitted(&self) -> Instant {
+        self.submitted
+    }
+
+    pub(crate) fn footprint(&self) -> Footprint {
+        Footprint {
+            rows: self.rows(),
+            slots: self.part.stages.iter().map(Vec::len).max().unwrap_or(0),
+        }
+    }
+
+    /// Drops the job (phase `Gone`) when its deadline has passed or its client
+    /// went away; true when it did.
+    pub(crate) fn drop_if_left(&mut self, now: Instant) -> bool {
+        if self.phase == Phase::Gone {
+            return false;
+        }
+        if self.deadline.is_some_and(|d| now >= d) {
+            self.expire();
+            true
+        } else if self.sink.is_closed() {
+            self.cancel();
+            true
+        } else {
+            false
+        }
     }
 
     pub(crate) fn mark_admitted(&mut self, now: Instant) {
@@ -541,7 +595,11 @@ impl Job {
             .observe(secs);
         self.stage_ms.push(secs * 1e3);
         if !alive {
-            self.cancel();
+            if self.deadline.is_some_and(|d| Instant::now() >= d) {
+                self.expire();
+            } else {
+                self.cancel();
+            }
             return Ok(());
         }
         if k < n_stages {
@@ -609,18 +667,30 @@ impl Job {
         );
         self.sink.send(JobEvent::Done(result));
         self.phase = Phase::Gone;
+        self.end = Some(End::Done);
     }
 
     pub(crate) fn fail(&mut self, message: String) {
         tracing::warn!(job = self.id, %message, "job failed");
         self.sink.send(JobEvent::Failed(message));
         self.phase = Phase::Gone;
+        self.end = Some(End::Failed);
     }
 
     pub(crate) fn cancel(&mut self) {
         METRICS.cancelled.inc();
         tracing::debug!(job = self.id, "job cancelled: receiver gone");
         self.phase = Phase::Gone;
+        self.end = Some(End::Cancelled);
+    }
+
+    /// Its deadline passed: dropped without an event (the front end answers
+    /// the deadline itself).
+    pub(crate) fn expire(&mut self) {
+        METRICS.expired.inc();
+        tracing::debug!(job = self.id, "job dropped: deadline passed");
+        self.phase = Phase::Gone;
+        self.end = Some(End::Expired);
     }
 
     pub(crate) fn take_trace(&mut self) -> Option<Trace> {

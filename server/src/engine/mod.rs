@@ -3,25 +3,29 @@
 //!
 //! - `job`: one request's state machine and per-row math (slots, CFG, UniPC, output).
 //! - `batch`: the tick that packs all runnable jobs into one padded call per graph.
-//! - here: the public handle (bounded queue, cancellation, shutdown) and the thread
-//!   loop, plus [`run_single`]/[`run_batch`], which drive the same tick without a
-//!   thread (the CLI and the parity tests).
+//! - `queue`: admission (oldest first, job and cell budgets, the queue delay).
+//! - here: the public handle (bounded queue, deadlines, cancellation, shutdown,
+//!   warmup, stats) and the thread loop, plus [`run_single`]/[`run_batch`], which
+//!   drive the same tick without a thread (the CLI and the parity tests).
 //!
-//! Front ends talk to the engine only through [`EngineHandle::submit`]: a bounded
-//! queue (full -> [`SubmitError::QueueFull`], which they map to 429) and a per-job
-//! channel of [`JobEvent`]s. Dropping the receiver cancels the job at its next step.
+//! Front ends talk to the engine only through [`EngineHandle::submit`] and friends:
+//! a bounded queue (full -> [`SubmitError::QueueFull`], which they map to 429) and
+//! a per-job channel of [`JobEvent`]s. Dropping the receiver cancels the job at its
+//! next step; a job whose deadline passed is dropped the same way.
 
 mod batch;
 mod job;
+mod queue;
 
+use std::collections::VecDeque;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
-use std::sync::mpsc as std_mpsc;
-use std::sync::{Arc, Mutex};
+use std::sync::{Arc, Condvar, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
 
 use tokio::sync::mpsc;
 
-use crate::backend::{Backend, BackendConfig, BackendError};
+use crate::backend::{Backend, BackendConfig, BackendError, Device};
 use crate::bundle::Bundle;
 use crate::job::{GenerateRequest, GenerateResult, JobEvent};
 use crate::metrics::METRICS;
@@ -30,12 +34,13 @@ pub use crate::noise::NoiseSource;
 pub use job::{Trace, KIND_EARLIER, KIND_GIVEN, KIND_NONE, KIND_PAD};
 
 use batch::Batcher;
-use job::{Job, Sink};
+use job::{End, Job, Sink};
+use queue::Limits;
 
 /// Engine settings.
 #[derive(Debug, Clone)]
 pub struct EngineConfig {
-    /// The ONNX Runtime library (`None`: `ORT_DYLIB_PATH`, else the system's).
+    /// The ONNX Runtime library (`None`: `ORT_DYLIB_PATH`).
     pub ort_dylib: Option<PathBuf>,
     /// Jobs that may wait for the engine; more -> [`SubmitError::QueueFull`].
     pub queue_capacity: usize,
@@ -45,6 +50,16 @@ pub struct EngineConfig {
     pub int8: bool,
     /// Jobs stepped together at most (each takes `samples x 2` rows of a call).
     pub max_batch: usize,
+    /// Padded cells of one denoiser call at most: rows (`samples x 2` per job) times
+    /// the target slots of the largest stage among the jobs. Checked when a job is
+    /// admitted, against its largest stage; a job over the budget by itself runs
+    /// alone. 0: no limit.
+    pub max_batch_frames: usize,
+    /// How long a job may wait for more jobs to fill the batch before it starts
+    /// (while the batch is below `max_batch` and the budget). 0: start at once.
+    pub max_queue_delay: Duration,
+    /// Where the graphs run.
+    pub device: Device,
 }
 
 impl Default for EngineConfig {
@@ -55,6 +70,19 @@ impl Default for EngineConfig {
             intra_threads: 0,
             int8: false,
             max_batch: 8,
+            max_batch_frames: 0,
+            max_queue_delay: Duration::ZERO,
+            device: Device::Cpu,
+        }
+    }
+}
+
+impl EngineConfig {
+    fn limits(&self) -> Limits {
+        Limits {
+            max_batch: self.max_batch.max(1),
+            max_cells: self.max_batch_frames,
+            max_delay: self.max_queue_delay,
         }
     }
 }
@@ -87,18 +115,138 @@ pub enum SubmitError {
     Invalid(String),
 }
 
-struct Submission {
-    job: Job,
+/// Per-job options of [`EngineHandle::submit_with_options`].
+#[derive(Debug, Clone, Default)]
+pub struct SubmitOptions {
+    /// The noise (`None`: seeded from the request's seed).
+    pub noise: Option<NoiseSource>,
+    /// When the request gives up: a job still queued or running then is dropped
+    /// at its next step (its receiver sees the channel close).
+    pub deadline: Option<Instant>,
+}
+
+/// What one engine has done so far (its own counts; the Prometheus metrics are
+/// process-wide).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct EngineStats {
+    /// Jobs waiting to be admitted.
+    pub queued: usize,
+    /// Jobs admitted and not yet finished.
+    pub running: usize,
+    pub admitted: u64,
+    pub finished: u64,
+    pub failed: u64,
+    /// Dropped because the client went away.
+    pub cancelled: u64,
+    /// Dropped because the deadline passed.
+    pub expired: u64,
+    pub denoise_calls: u64,
+    /// Denoiser calls that stepped more than one job.
+    pub batched_calls: u64,
+    pub max_jobs_per_call: usize,
+    pub max_rows_per_call: usize,
+    /// Largest padded `rows x target slots` of a call.
+    pub max_cells_per_call: usize,
+}
+
+/// The engine's own counters, shared by its thread and its handles.
+#[derive(Debug, Default)]
+pub(crate) struct Counters {
+    admitted: AtomicU64,
+    running: AtomicUsize,
+    finished: AtomicU64,
+    failed: AtomicU64,
+    cancelled: AtomicU64,
+    expired: AtomicU64,
+    denoise_calls: AtomicU64,
+    batched_calls: AtomicU64,
+    max_jobs_per_call: AtomicUsize,
+    max_rows_per_call: AtomicUsize,
+    max_cells_per_call: AtomicUsize,
+}
+
+impl Counters {
+    pub(crate) fn record_end(&self, end: Option<End>) {
+        let c = match end {
+            Some(End::Done) => &self.finished,
+            Some(End::Cancelled) => &self.cancelled,
+            Some(End::Expired) => &self.expired,
+            Some(End::Failed) | None => &self.failed,
+        };
+        c.fetch_add(1, Ordering::Relaxed);
+    }
+
+    pub(crate) fn record_call(&self, jobs: usize, rows: usize, cells: usize) {
+        self.denoise_calls.fetch_add(1, Ordering::Relaxed);
+        if jobs > 1 {
+            self.batched_calls.fetch_add(1, Ordering::Relaxed);
+        }
+        self.max_jobs_per_call.fetch_max(jobs, Ordering::Relaxed);
+        self.max_rows_per_call.fetch_max(rows, Ordering::Relaxed);
+        self.max_cells_per_call.fetch_max(cells, Ordering::Relaxed);
+    }
+
+    fn snapshot(&self, queued: usize) -> EngineStats {
+        let get = |a: &AtomicU64| a.load(Ordering::Relaxed);
+        let getu = |a: &AtomicUsize| a.load(Ordering::Relaxed);
+        EngineStats {
+            queued,
+            running: getu(&self.running),
+            admitted: get(&self.admitted),
+            finished: get(&self.finished),
+            failed: get(&self.failed),
+            cancelled: get(&self.cancelled),
+            expired: get(&self.expired),
+            denoise_calls: get(&self.denoise_calls),
+            batched_calls: get(&self.batched_calls),
+            max_jobs_per_call: getu(&self.max_jobs_per_call),
+            max_rows_per_call: getu(&self.max_rows_per_call),
+            max_cells_per_call: getu(&self.max_cells_per_call),
+        }
+    }
+}
+
+/// The queue between the handles and the engine thread.
+#[derive(Default)]
+struct InboxState {
+    jobs: VecDeque<Job>,
+    /// No more submissions (shutdown); the engine exits once the queue and its
+    /// running jobs are done.
+    closed: bool,
+    /// Drop everything and exit now.
+    abort: bool,
+}
+
+#[derive(Default)]
+struct Inbox {
+    state: Mutex<InboxState>,
+    wake: Condvar,
+}
+
+impl Inbox {
+    fn lock(&self) -> MutexGuard<'_, InboxState> {
+        self.state.lock().unwrap_or_else(|p| p.into_inner())
+    }
 }
 
 struct Shared {
     bundle: Arc<Bundle>,
-    tx: Mutex<Option<std_mpsc::SyncSender<Submission>>>,
-    depth: AtomicUsize,
+    config: EngineConfig,
+    inbox: Arc<Inbox>,
+    counters: Arc<Counters>,
     shutting_down: AtomicBool,
     next_id: AtomicU64,
     thread: Mutex<Option<std::thread::JoinHandle<()>>>,
     schedules: Mutex<std::collections::HashMap<usize, Arc<crate::unipc::Schedule>>>,
+}
+
+impl Drop for Shared {
+    /// The last handle is gone: no one can submit any more, so the engine thread
+    /// finishes what it has and exits.
+    fn drop(&mut self) {
+        self.inbox.lock().closed = true;
+        self.inbox.wake.notify_all();
+    }
 }
 
 /// A handle to a running engine; cheap to clone.
@@ -116,6 +264,16 @@ impl std::fmt::Debug for EngineHandle {
     }
 }
 
+/// What the start-up warmup ran.
+#[derive(Debug, Clone, Copy)]
+pub struct WarmupReport {
+    pub jobs: usize,
+    /// Rows of the largest denoiser call it made.
+    pub rows: usize,
+    pub frames: usize,
+    pub elapsed: Duration,
+}
+
 pub struct Engine;
 
 impl Engine {
@@ -128,73 +286,134 @@ impl Engine {
                 ort_dylib: cfg.ort_dylib.clone(),
                 intra_threads: cfg.intra_threads,
                 int8: cfg.int8,
+                device: cfg.device,
             },
         )?;
-        let mut batcher = Batcher::new(bundle.clone(), false);
+        let counters = Arc::new(Counters::default());
+        let mut batcher = Batcher::new(bundle.clone(), false, counters.clone());
         batcher
             .ensure_uncond(&mut backend)
             .map_err(EngineError::Failed)?;
-        let (tx, rx) = std_mpsc::sync_channel::<Submission>(cfg.queue_capacity.max(1));
+        let inbox = Arc::new(Inbox::default());
+        let limits = cfg.limits();
+        tracing::info!(
+            max_batch = limits.max_batch,
+            max_batch_frames = limits.max_cells,
+            max_queue_delay_ms = limits.max_delay.as_millis() as u64,
+            queue_capacity = cfg.queue_capacity,
+            device = %cfg.device,
+            "engine started"
+        );
         let shared = Arc::new(Shared {
             bundle,
-            tx: Mutex::new(Some(tx)),
-            depth: AtomicUsize::new(0),
+            config: cfg,
+            inbox: inbox.clone(),
+            counters: counters.clone(),
             shutting_down: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
             thread: Mutex::new(None),
             schedules: Mutex::new(Default::default()),
         });
-        let weak = Arc::downgrade(&shared);
-        let max_batch = cfg.max_batch.max(1);
         let th = std::thread::Builder::new()
             .name("pmg-engine".into())
-            .spawn(move || engine_loop(backend, batcher, rx, weak, max_batch))
+            .spawn(move || engine_loop(backend, batcher, inbox, counters, limits))
             .map_err(|e| EngineError::Thread(e.to_string()))?;
         *shared.thread.lock().unwrap_or_else(|p| p.into_inner()) = Some(th);
         Ok(EngineHandle { shared })
     }
 }
 
+/// What the engine thread does next.
+enum Next {
+    Admit(Vec<Job>),
+    Abort,
+    Stop,
+}
+
+/// Between two ticks: drop queued jobs that are gone, then admit what the
+/// limits allow. Blocks while the engine is idle and nothing may start yet.
+fn next_jobs(inbox: &Inbox, counters: &Counters, batcher: &Batcher, limits: &Limits) -> Next {
+    let mut st = inbox.lock();
+    loop {
+        if st.abort {
+            return Next::Abort;
+        }
+        let now = Instant::now();
+        st.jobs.retain_mut(|j| {
+            if j.drop_if_left(now) {
+                counters.record_end(j.end);
+                METRICS.queue_depth.dec();
+                false
+            } else {
+                true
+            }
+        });
+        let running = batcher.footprints();
+        let plan = queue::plan(&running, st.jobs.iter().map(Job::footprint), limits);
+        let waited = st
+            .jobs
+            .front()
+            .map(|j| now.saturating_duration_since(j.submitted()));
+        if let Some(w) = waited {
+            if queue::admit_now(&plan, w, st.closed, limits) {
+                let jobs: Vec<Job> = st.jobs.drain(..plan.admit).collect();
+                METRICS.queue_depth.sub(jobs.len() as i64);
+                return Next::Admit(jobs);
+            }
+        }
+        if !batcher.is_idle() {
+            return Next::Admit(Vec::new());
+        }
+        st = match waited {
+            None if st.closed => return Next::Stop,
+            None => inbox.wake.wait(st).unwrap_or_else(|p| p.into_inner()),
+            Some(w) => {
+                let left = limits
+                    .max_delay
+                    .saturating_sub(w)
+                    .max(Duration::from_millis(1));
+                inbox
+                    .wake
+                    .wait_timeout(st, left)
+                    .unwrap_or_else(|p| p.into_inner())
+                    .0
+            }
+        };
+    }
+}
+
 fn engine_loop(
     mut backend: Backend,
     mut batcher: Batcher,
-    rx: std_mpsc::Receiver<Submission>,
-    shared: std::sync::Weak<Shared>,
-    max_batch: usize,
+    inbox: Arc<Inbox>,
+    counters: Arc<Counters>,
+    limits: Limits,
 ) {
-    let dec_depth = |shared: &std::sync::Weak<Shared>| {
-        if let Some(s) = shared.upgrade() {
-            let d = s.depth.fetch_sub(1, Ordering::SeqCst).saturating_sub(1);
-            METRICS.queue_depth.set(d as i64);
-        }
-    };
-    let mut disconnected = false;
     loop {
-        // admit waiting jobs between steps
-        while !disconnected && batcher.jobs.len() < max_batch {
-            let next = if batcher.is_idle() {
-                rx.recv().map_err(|_| std_mpsc::TryRecvError::Disconnected)
-            } else {
-                rx.try_recv()
-            };
-            match next {
-                Ok(mut sub) => {
-                    dec_depth(&shared);
-                    if sub.job.sink.is_closed() {
-                        // its client left while it waited: no slot, no work
-                        sub.job.cancel();
-                    } else {
-                        batcher.push(sub.job);
-                    }
+        match next_jobs(&inbox, &counters, &batcher, &limits) {
+            Next::Stop => break,
+            Next::Abort => {
+                let queued: Vec<Job> = inbox.lock().jobs.drain(..).collect();
+                for _ in &queued {
+                    METRICS.queue_depth.dec();
+                    counters.record_end(Some(End::Failed));
                 }
-                Err(std_mpsc::TryRecvError::Empty) => break,
-                Err(std_mpsc::TryRecvError::Disconnected) => disconnected = true,
+                let running = batcher.jobs.len();
+                batcher.abort_all();
+                tracing::warn!(
+                    queued = queued.len(),
+                    running,
+                    "engine aborted: unfinished jobs dropped"
+                );
+                break;
+            }
+            Next::Admit(jobs) => {
+                for job in jobs {
+                    batcher.push(job);
+                }
             }
         }
         if batcher.is_idle() {
-            if disconnected {
-                break;
-            }
             continue;
         }
         let tick =
@@ -211,7 +430,7 @@ impl EngineHandle {
     /// Queue a job. Events arrive on the returned receiver: one `Stage` per sample and
     /// stage, then `Done` or `Failed`. Dropping the receiver cancels the job.
     pub fn submit(&self, req: GenerateRequest) -> Result<mpsc::Receiver<JobEvent>, SubmitError> {
-        self.submit_with(req, None)
+        self.submit_with_options(req, SubmitOptions::default())
     }
 
     /// [`submit`](Self::submit) with explicit noise (`None`: seeded from `req.seed`).
@@ -220,6 +439,31 @@ impl EngineHandle {
         req: GenerateRequest,
         noise: Option<NoiseSource>,
     ) -> Result<mpsc::Receiver<JobEvent>, SubmitError> {
+        self.submit_with_options(
+            req,
+            SubmitOptions {
+                noise,
+                ..SubmitOptions::default()
+            },
+        )
+    }
+
+    /// [`submit`](Self::submit) with noise and a deadline.
+    pub fn submit_with_options(
+        &self,
+        req: GenerateRequest,
+        opts: SubmitOptions,
+    ) -> Result<mpsc::Receiver<JobEvent>, SubmitError> {
+        let (job, rx) = self.make_job(req, opts)?;
+        self.enqueue(vec![job], false)?;
+        Ok(rx)
+    }
+
+    fn make_job(
+        &self,
+        req: GenerateRequest,
+        opts: SubmitOptions,
+    ) -> Result<(Job, mpsc::Receiver<JobEvent>), SubmitError> {
         if self.shared.shutting_down.load(Ordering::SeqCst) {
             return Err(SubmitError::ShuttingDown);
         }
@@ -244,9 +488,9 @@ impl EngineHandle {
             }
         };
         let (etx, erx) = mpsc::channel(job::event_capacity(&req));
-        let noise = noise.unwrap_or(NoiseSource::Seeded(req.seed));
+        let noise = opts.noise.unwrap_or(NoiseSource::Seeded(req.seed));
         let id = self.shared.next_id.fetch_add(1, Ordering::Relaxed);
-        let job = Job::new(
+        let mut job = Job::new(
             id,
             req,
             bundle.clone(),
@@ -256,43 +500,123 @@ impl EngineHandle {
             false,
         )
         .map_err(SubmitError::Invalid)?;
-        let guard = self.shared.tx.lock().unwrap_or_else(|p| p.into_inner());
-        let tx = guard.as_ref().ok_or(SubmitError::ShuttingDown)?;
-        // count before sending so the engine's decrement never underflows
-        let d = self.shared.depth.fetch_add(1, Ordering::SeqCst) + 1;
-        match tx.try_send(Submission { job }) {
-            Ok(()) => {
-                METRICS.queue_depth.set(d as i64);
-                Ok(erx)
-            }
-            Err(e) => {
-                self.shared.depth.fetch_sub(1, Ordering::SeqCst);
-                Err(match e {
-                    std_mpsc::TrySendError::Full(_) => SubmitError::QueueFull,
-                    std_mpsc::TrySendError::Disconnected(_) => SubmitError::ShuttingDown,
-                })
-            }
+        job.deadline = opts.deadline;
+        Ok((job, erx))
+    }
+
+    /// Queue `jobs` together (all or none); `force` ignores the capacity.
+    fn enqueue(&self, jobs: Vec<Job>, force: bool) -> Result<(), SubmitError> {
+        let mut st = self.shared.inbox.lock();
+        if st.closed {
+            return Err(SubmitError::ShuttingDown);
         }
+        if !force && st.jobs.len() + jobs.len() > self.shared.config.queue_capacity.max(1) {
+            return Err(SubmitError::QueueFull);
+        }
+        METRICS.queue_depth.add(jobs.len() as i64);
+        st.jobs.extend(jobs);
+        drop(st);
+        self.shared.inbox.wake.notify_all();
+        Ok(())
+    }
+
+    /// Run one generation at the largest batch before taking traffic, so the first
+    /// requests do not pay ONNX Runtime's first-run costs (and a batch that does not
+    /// fit in memory fails now, not under load): `max_batch` jobs of one sample,
+    /// a typical length (120 frames within the bundle's range), no keyframes, one
+    /// stage of two steps. Blocking; call outside async code.
+    pub fn warmup(&self) -> Result<WarmupReport, EngineError> {
+        let bundle = self.shared.bundle.clone();
+        let m = &bundle.manifest;
+        let frames = 120usize.clamp(m.motion.min_frames.max(1), m.motion.max_frames.max(1));
+        let text = "a person walks forward";
+        let token_ids = bundle
+            .tokenize(text)
+            .or_else(|_| bundle.tokenize(""))
+            .map_err(|e| EngineError::Invalid(format!("warmup text: {e}")))?;
+        let n = self.shared.config.max_batch.max(1);
+        let t0 = Instant::now();
+        let mut jobs = Vec::with_capacity(n);
+        let mut receivers = Vec::with_capacity(n);
+        let mut rows_per_job = 0;
+        for i in 0..n {
+            let req = GenerateRequest {
+                text: text.into(),
+                token_ids: token_ids.clone(),
+                frames,
+                keyframes: Vec::new(),
+                stages: 1,
+                steps: 2,
+                guidance: m.defaults.guidance,
+                seed: i as u64,
+                samples: 1,
+                want_features: false,
+            };
+            let (job, rx) = self.make_job(req, SubmitOptions::default())?;
+            rows_per_job = job.footprint().rows;
+            jobs.push(job);
+            receivers.push(rx);
+        }
+        self.enqueue(jobs, true)?;
+        for mut rx in receivers {
+            wait_blocking(&mut rx)?;
+        }
+        // a job's last event goes out just before the engine lets it go
+        let settle = Instant::now() + Duration::from_secs(1);
+        while self.running_jobs() > 0 && Instant::now() < settle {
+            std::thread::sleep(Duration::from_millis(1));
+        }
+        let elapsed = t0.elapsed();
+        METRICS.warmup_seconds.set(elapsed.as_secs_f64());
+        Ok(WarmupReport {
+            jobs: n,
+            rows: self.stats().max_rows_per_call.max(rows_per_job),
+            frames,
+            elapsed,
+        })
     }
 
     pub fn bundle(&self) -> &Arc<Bundle> {
         &self.shared.bundle
     }
 
+    pub fn config(&self) -> &EngineConfig {
+        &self.shared.config
+    }
+
     /// Jobs waiting to be admitted.
     pub fn queue_depth(&self) -> usize {
-        self.shared.depth.load(Ordering::SeqCst)
+        self.shared.inbox.lock().jobs.len()
+    }
+
+    /// Jobs admitted and not yet finished.
+    pub fn running_jobs(&self) -> usize {
+        self.shared.counters.running.load(Ordering::Relaxed)
+    }
+
+    pub fn stats(&self) -> EngineStats {
+        let queued = self.queue_depth();
+        self.shared.counters.snapshot(queued)
     }
 
     /// Stop taking work; jobs already accepted (queued or running) still finish, then
     /// the engine thread exits. Non-blocking; see [`join`](Self::join).
     pub fn shutdown(&self) {
         self.shared.shutting_down.store(true, Ordering::SeqCst);
-        self.shared
-            .tx
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
+        self.shared.inbox.lock().closed = true;
+        self.shared.inbox.wake.notify_all();
+    }
+
+    /// Stop now: queued and running jobs are dropped at the next step (their
+    /// receivers see the channel close), then the thread exits.
+    pub fn abort(&self) {
+        self.shared.shutting_down.store(true, Ordering::SeqCst);
+        {
+            let mut st = self.shared.inbox.lock();
+            st.closed = true;
+            st.abort = true;
+        }
+        self.shared.inbox.wake.notify_all();
     }
 
     pub fn is_shutting_down(&self) -> bool {
@@ -383,7 +707,7 @@ pub fn run_batch(
     bundle: &Arc<Bundle>,
     reqs: Vec<(GenerateRequest, NoiseSource)>,
 ) -> Vec<Result<RunOutput, EngineError>> {
-    let mut batcher = Batcher::new(bundle.clone(), true);
+    let mut batcher = Batcher::new(bundle.clone(), true, Arc::new(Counters::default()));
     let n = reqs.len();
     let mut outs: Vec<Option<Result<RunOutput, EngineError>>> = (0..n).map(|_| None).collect();
     for (i, (req, noise)) in reqs.into_iter().enumerate() {

@@ -86,17 +86,68 @@ pub fn load_bundle() -> Arc<Bundle> {
 }
 
 pub fn start_engine(bundle: Arc<Bundle>, queue_capacity: usize, max_batch: usize) -> EngineHandle {
+    start_engine_with(
+        bundle,
+        EngineConfig {
+            queue_capacity,
+            max_batch,
+            ..EngineConfig::default()
+        },
+    )
+}
+
+/// An engine with `config` (the library and one intra-op thread filled in).
+pub fn start_engine_with(bundle: Arc<Bundle>, config: EngineConfig) -> EngineHandle {
     Engine::start(
         bundle,
         EngineConfig {
             ort_dylib: Some(ort_dylib()),
-            queue_capacity,
             intra_threads: 1,
-            int8: false,
-            max_batch,
+            ..config
         },
     )
     .unwrap_or_else(|e| panic!("the engine does not start on the tiny bundle: {e}"))
+}
+
+/// A ready server of its own, on the caller's runtime, and its engine.
+pub struct Running {
+    pub server: Server,
+    pub engine: EngineHandle,
+    pub addrs: Addrs,
+}
+
+pub async fn start_ready(config: ApiConfig, engine: EngineConfig) -> Running {
+    let bundle = load_bundle();
+    let server = start_server(bundle.clone(), config).await;
+    let handle = tokio::task::spawn_blocking(move || start_engine_with(bundle, engine))
+        .await
+        .expect("engine start-up");
+    server
+        .set_ready(handle.clone())
+        .await
+        .expect("first engine");
+    let addrs = Addrs {
+        http: server.http_addr(),
+        grpc: server.grpc_addr(),
+    };
+    Running {
+        server,
+        engine: handle,
+        addrs,
+    }
+}
+
+/// Polls `cond` every 20 ms for up to `secs` seconds; panics with `what` when
+/// it never holds.
+pub async fn eventually(secs: u64, what: &str, mut cond: impl FnMut() -> bool) {
+    let until = std::time::Instant::now() + std::time::Duration::from_secs(secs);
+    while !cond() {
+        assert!(
+            std::time::Instant::now() < until,
+            "not within {secs} s: {what}"
+        );
+        tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    }
 }
 
 fn local() -> SocketAddr {
@@ -296,4 +347,95 @@ pub fn without_timings(mut response: Value) -> Value {
         map.remove("timings");
     }
     response
+}
+
+/// `request(frames)` as protobuf (keyframes at 0 and frames-1).
+pub fn grpc_request(frames: u32) -> pmg_server::api::grpc::proto::GenerateRequest {
+    use pmg_server::api::grpc::proto;
+    let pose: Vec<f32> = pose()
+        .as_array()
+        .expect("a pose")
+        .iter()
+        .flat_map(|j| {
+            j.as_array()
+                .expect("a joint")
+                .iter()
+                .map(|v| v.as_f64().expect("a number") as f32)
+                .collect::<Vec<_>>()
+        })
+        .collect();
+    proto::GenerateRequest {
+        text: "a person walks forward and waves".into(),
+        frames,
+        keyframes: vec![
+            proto::Keyframe {
+                frame: 0,
+                joints: pose.clone(),
+            },
+            proto::Keyframe {
+                frame: frames - 1,
+                joints: pose,
+            },
+        ],
+        stages: Some(3),
+        steps: Some(4),
+        seed: Some(42),
+        ..Default::default()
+    }
+}
+
+/// A request that keeps the engine busy for seconds (196 frames, 8 stages of 50
+/// steps, 8 samples), in small steps, so a cancellation lands mid-job.
+pub fn long_request() -> Value {
+    let mut r = request(196);
+    r["stages"] = json!(8);
+    r["steps"] = json!(50);
+    r["samples"] = json!(8);
+    r
+}
+
+pub fn long_grpc_request() -> pmg_server::api::grpc::proto::GenerateRequest {
+    let mut r = grpc_request(196);
+    r.stages = Some(8);
+    r.steps = Some(50);
+    r.samples = Some(8);
+    r
+}
+
+/// A raw HTTP/1.1 POST of `body` to /v1/generate on a fresh connection (so
+/// that dropping the stream is a client disconnect).
+pub async fn raw_post(addr: SocketAddr, body: &Value, accept: &str) -> tokio::net::TcpStream {
+    use tokio::io::AsyncWriteExt;
+    let body = body.to_string();
+    let mut stream = tokio::net::TcpStream::connect(addr)
+        .await
+        .expect("connect to the HTTP port");
+    let head = format!(
+        "POST /v1/generate HTTP/1.1\r\nhost: {addr}\r\ncontent-type: application/json\r\n\
+         accept: {accept}\r\ncontent-length: {}\r\n\r\n",
+        body.len()
+    );
+    stream.write_all(head.as_bytes()).await.expect("write");
+    stream.write_all(body.as_bytes()).await.expect("write");
+    stream
+}
+
+/// Reads from `stream` until `needle` has arrived (or panics after `secs`).
+pub async fn read_until(stream: &mut tokio::net::TcpStream, needle: &str, secs: u64) -> String {
+    use tokio::io::AsyncReadExt;
+    let mut seen = Vec::new();
+    let mut buf = [0u8; 8192];
+    let until = tokio::time::Instant::now() + std::time::Duration::from_secs(secs);
+    loop {
+        let text = String::from_utf8_lossy(&seen).into_owned();
+        if text.contains(needle) {
+            return text;
+        }
+        let n = tokio::time::timeout_at(until, stream.read(&mut buf))
+            .await
+            .unwrap_or_else(|_| panic!("no {needle:?} within {secs} s; got {text:?}"))
+            .expect("read");
+        assert!(n > 0, "connection closed before {needle:?}; got {text:?}");
+        seen.extend_from_slice(&buf[..n]);
+    }
 }
