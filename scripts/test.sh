@@ -18,6 +18,14 @@ cargo fmt --all --check
 cargo clippy --workspace --all-targets --locked -- -D warnings
 cargo test --workspace --locked
 
+# `cargo test` built target/debug/pmg (the integration tests run the binary).
+export PMG_BIN="$root/target/debug/pmg"
+
 echo "== tests/: end to end (bundle exported by models/, served by server/)"
-cargo build -p pmg-server --locked
-PMG_BIN="$root/target/debug/pmg" models/.venv/bin/python -m pytest -q tests
+models/.venv/bin/python -m pytest -q -p no:cacheprovider tests/test_e2e.py
+
+echo "== deploy/: promtool checks, alert rule tests, dashboard metrics"
+bash deploy/check.sh
+
+echo "== loadtest/: a short k6 run (HTTP and gRPC streaming) against the tiny bundle"
+bash loadtest/run.sh --ci --bin "$PMG_BIN"
