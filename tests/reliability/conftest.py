@@ -72,9 +72,14 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def series(name: str, **labels: str) -> str:
+    """The key of one labelled series in parse_metrics' result (labels in sorted order)."""
+    return name + "{" + ",".join(f'{k}="{v}"' for k, v in sorted(labels.items())) + "}"
+
+
 def parse_metrics(text: str) -> dict[str, float]:
-    """Prometheus text -> {series name, labels included as written: value}; also
-    {bare name: sum over label sets}."""
+    """Prometheus text -> {series(name, **labels): value} for each labelled series, and
+    {bare name: sum over its label sets}."""
     out: dict[str, float] = {}
     for line in text.splitlines():
         if not line or line.startswith("#"):
@@ -84,7 +89,8 @@ def parse_metrics(text: str) -> dict[str, float]:
             continue
         v = float(m.group(3))
         if m.group(2):
-            out[m.group(1) + m.group(2)] = v
+            labels = dict(re.findall(r'(\w+)="((?:[^"\\]|\\.)*)"', m.group(2)))
+            out[series(m.group(1), **labels)] = v
         out[m.group(1)] = out.get(m.group(1), 0.0) + v
     return out
 
@@ -113,7 +119,9 @@ class Service:
 
     def __enter__(self) -> "Service":
         self.log = open(self.log_path, "w")
-        self.proc = subprocess.Popen(self.cmd, stdout=self.log, stderr=subprocess.STDOUT)
+        # Only the flags configure it: no PMG_* setting of the caller's (an API key, say) leaks in.
+        env = {k: v for k, v in os.environ.items() if not k.startswith("PMG_")}
+        self.proc = subprocess.Popen(self.cmd, stdout=self.log, stderr=subprocess.STDOUT, env=env)
         deadline = time.time() + 120
         while True:
             if self.proc.poll() is not None:

@@ -12,7 +12,7 @@ import socket
 import struct
 import time
 
-from conftest import REPORT, Service, request_body
+from conftest import REPORT, Service, request_body, series
 
 CLIENTS = 12
 # Long: every frame but two generated, many stages and steps, several samples.
@@ -67,8 +67,8 @@ def test_clients_that_go_away_leave_no_job_behind():
         ok, m1, _ = wait_for(svc, idle, max(10.0, 3 * solo_s))
         clear_s = time.time() - t_closed
         cancelled = m1.get("pmg_cancelled_jobs_total", 0) - m0.get("pmg_cancelled_jobs_total", 0)
-        cancelled_requests = (m1.get('pmg_requests_total{protocol="http",outcome="cancelled"}', 0)
-                              - m0.get('pmg_requests_total{protocol="http",outcome="cancelled"}', 0))
+        key = series("pmg_requests_total", protocol="http", outcome="cancelled")
+        cancelled_requests = m1.get(key, 0) - m0.get(key, 0)
         status2, resp2 = svc.post(request_body(), timeout=60)
         log_tail = svc.log_tail()
 
@@ -81,6 +81,10 @@ def test_clients_that_go_away_leave_no_job_behind():
     assert ok, (f"jobs left behind {clear_s:.1f} s after the clients went away: queue {m1.get('pmg_queue_depth')}, "
                 f"in flight {m1.get('pmg_in_flight_requests')}, engine jobs {m1.get('pmg_engine_jobs')}\n{log_tail}")
     assert cancelled >= CLIENTS, f"pmg_cancelled_jobs_total moved by {cancelled}, expected >= {CLIENTS}"
-    # Running all of them (CLIENTS x solo, batched) would take far longer than this.
-    assert clear_s < max(2.0, solo_s), f"idle only {clear_s:.1f} s after the close (one request alone: {solo_s:.1f} s)"
+    assert cancelled_requests == CLIENTS, \
+        f'pmg_requests_total{{outcome="cancelled"}} moved by {cancelled_requests}, expected {CLIENTS}'
+    # The jobs go at the engine's next step; running them (CLIENTS of them, max-batch 8 at a
+    # time, each about as long as the solo one) would take well over a solo request's time.
+    assert clear_s < max(1.0, 0.5 * solo_s), \
+        f"idle only {clear_s:.1f} s after the close (one request alone: {solo_s:.1f} s)"
     assert status2 == 200, f"a normal request afterwards: {status2} {resp2}"

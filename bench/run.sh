@@ -1,0 +1,26 @@
+#!/usr/bin/env bash
+# One command for the pmg benchmark (bench/bench.py; docs/performance.md explains it):
+# throughput and latency at concurrency 1, 4, 16, 32 with batching on and off, the
+# service's single-request latency against the Python reference sampler, and the share
+# of a request spent in ONNX Runtime. Writes bench/results/<date>.json and .md.
+#
+#   bench/run.sh                                   # tiny bundle, ~5 min on 2 cores
+#   bench/run.sh --bundle models/bundles/default   # the real model, ~5 min
+#   bench/run.sh --smoke --out /tmp/bench          # CI: ~20 s, fails on any non-200
+#   bench/run.sh --help                            # every option
+#
+# The binary is target/release/pmg (built when missing) unless --bin or PMG_BIN says
+# otherwise; ONNX Runtime is ORT_DYLIB_PATH, else the models/.venv onnxruntime wheel's
+# library (the one the Python reference uses). Needs models/.venv (scripts/python-env.sh).
+set -euo pipefail
+root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+cd "$root"
+py="$root/models/.venv/bin/python"
+[ -x "$py" ] || { echo "bench/run.sh: models/.venv missing: run scripts/python-env.sh first" >&2; exit 2; }
+want_bin=1
+for a in "$@"; do case "$a" in --bin|--bin=*|-h|--help) want_bin=0 ;; esac; done
+if [ "$want_bin" = 1 ] && [ -z "${PMG_BIN:-}" ] && [ ! -x target/release/pmg ]; then
+  echo "bench/run.sh: building target/release/pmg" >&2
+  cargo build --release --locked -p pmg-server >&2
+fi
+exec "$py" bench/bench.py "$@"
