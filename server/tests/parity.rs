@@ -20,37 +20,8 @@ use pmg_server::motion::{self, FEATURE_DIM};
 use pmg_server::partition::Partition;
 use serde_json::Value;
 
-fn repo() -> PathBuf {
-    PathBuf::from(env!("CARGO_MANIFEST_DIR"))
-        .parent()
-        .unwrap()
-        .to_path_buf()
-}
-
-/// `ORT_DYLIB_PATH`, else the ONNX Runtime library of the repository's Python venv.
-fn ort_dylib() -> PathBuf {
-    if let Some(p) = std::env::var_os("ORT_DYLIB_PATH").filter(|s| !s.is_empty()) {
-        return PathBuf::from(p);
-    }
-    let lib = repo().join("models/.venv/lib");
-    let found = std::fs::read_dir(&lib).ok().and_then(|rd| {
-        rd.flatten().find_map(|py| {
-            let capi = py.path().join("site-packages/onnxruntime/capi");
-            std::fs::read_dir(&capi)
-                .ok()?
-                .flatten()
-                .map(|e| e.path())
-                .find(|p| {
-                    p.file_name()
-                        .and_then(|n| n.to_str())
-                        .is_some_and(|n| n.starts_with("libonnxruntime.so"))
-                })
-        })
-    });
-    found.unwrap_or_else(|| {
-        panic!("ONNX Runtime not found: set ORT_DYLIB_PATH to the onnxruntime wheel's capi/libonnxruntime.so.* (none under {})", lib.display())
-    })
-}
+mod common;
+use common::{ort_dylib, repo};
 
 fn bundle_dir() -> PathBuf {
     let d = repo().join("models/bundles/tiny");
