@@ -50,8 +50,9 @@ ARG ONNXRUNTIME_VERSION
 # build context.
 ARG BUNDLE=models/bundles/default
 
-# libstdc++6 and libgcc-s1 for ONNX Runtime; curl for the HEALTHCHECK. Versions
-# come from the pinned Debian release.
+# libstdc++6 and libgcc-s1 for ONNX Runtime; curl for the HEALTHCHECK.
+# DL3008 (pin apt versions): the Debian release is pinned, and exact package
+# versions would break the build at its next point or security release.
 # hadolint ignore=DL3008
 RUN apt-get update \
  && apt-get install -y --no-install-recommends libstdc++6 libgcc-s1 curl \
@@ -74,8 +75,8 @@ ENV ORT_DYLIB_PATH=/opt/pmg/lib/libonnxruntime.so.${ONNXRUNTIME_VERSION} \
 USER 10001:10001
 EXPOSE 8080 50051
 
-# Liveness (the process serves HTTP); readiness is GET /readyz. Shell form, so
-# that a changed PMG_PORT is used.
+# Liveness (the process serves HTTP); readiness is GET /readyz.
+# DL3025 (JSON form): the shell form is needed so that a changed PMG_PORT is used.
 # hadolint ignore=DL3025
 HEALTHCHECK --interval=10s --timeout=3s --start-period=30s --retries=3 \
   CMD curl -fsS "http://127.0.0.1:${PMG_PORT:-8080}/healthz" >/dev/null || exit 1

@@ -15,10 +15,9 @@ What one run measures (docs/performance.md explains the method):
 2. Single request: the service (fresh start, one client, requests one after another)
    against pmg.sampler.generate_bundle (ONNX Runtime + diffusers UniPC) on the same bundle,
    text, frames, keyframes, stages, steps, guidance and ORT intra-op thread count.
-3. ORT share: for the service, between (text encode + denoiser step histograms) / request
-   duration histogram (lower bound: FSD has no histogram) and (text + stage times of the
-   responses) / the same (upper bound); for Python, the time inside InferenceSession.run
-   over the generate_bundle call.
+3. ORT share: for the service, (text encoder + FSD + denoiser call histograms) / request
+   duration histogram, with (text + stage times of the responses) / the same as an upper
+   bound; for Python, the time inside InferenceSession.run over the generate_bundle call.
 
 Everything is repeated --rounds times (3), interleaved: at each concurrency the on and off
 points run back to back, in alternating order, and the single-request rounds alternate
@@ -53,10 +52,8 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 REQUEST = ROOT / "loadtest" / "request.json"
 
-# Histograms whose sum is time spent inside ONNX Runtime session runs. The FSD graph has
-# no histogram of its own (yet): any histogram matching this pattern counts if present.
-ORT_HISTOGRAMS = ("pmg_text_encode_duration_seconds", "pmg_step_duration_seconds")
-ORT_EXTRA = re.compile(r"^pmg_fsd\w*_duration_seconds$")
+# Histograms whose sum is time spent in ONNX Runtime calls: one per graph.
+ORT_HISTOGRAMS = ("pmg_text_encode_duration_seconds", "pmg_fsd_duration_seconds", "pmg_step_duration_seconds")
 
 
 def log(msg: str) -> None:
@@ -257,8 +254,7 @@ def server_default(bin_path: str, flag: str):
 
 
 def ort_seconds(m: dict[str, float]) -> float:
-    names = list(ORT_HISTOGRAMS) + [k[: -len("_sum")] for k in m if k.endswith("_sum") and ORT_EXTRA.match(k[:-4])]
-    return sum(m.get(n + "_sum", 0.0) for n in names)
+    return sum(m.get(n + "_sum", 0.0) for n in ORT_HISTOGRAMS)
 
 
 def metric_delta(a: dict[str, float], b: dict[str, float]) -> dict:
@@ -273,7 +269,6 @@ def metric_delta(a: dict[str, float], b: dict[str, float]) -> dict:
         "requests": req_n,
         "denoiser_calls": batches,
         "mean_batch": (d.get("pmg_batch_size_sum", 0.0) / batches) if batches else None,
-        "fsd_histogram": any(ORT_EXTRA.match(k[:-4]) for k in b if k.endswith("_sum")),
     }
 
 
@@ -403,8 +398,8 @@ def single_requests(server: Server, body: bytes, warmup: int, reps: int, timeout
                        "p95": pct(lat, 95)},
         "server_total_ms": {"p50": pct(server_ms, 50), "mean": float(np.mean(server_ms))},
         "ort_ms_per_request": d["ort_seconds"] * 1e3 / reps,
-        # ONNX Runtime time (text encoder + denoiser steps; FSD only when the service has a
-        # histogram for it) over the server's request duration histogram: a lower bound.
+        # ONNX Runtime time (text encoder + FSD + denoiser calls) over the server's request
+        # duration histogram.
         "ort_share": d["ort_seconds"] / d["request_seconds"] if d["request_seconds"] else None,
         # Text + all stage time (so FSD too, but also the UniPC arithmetic and packing, which
         # are not ORT) over the same: an upper bound.
@@ -524,13 +519,10 @@ def markdown(res: dict) -> str:
                           f"{fmt(r['p50_client'], 2)}x{spread(r['p50_client_rounds'])} (against the service's "
                           f"server-side time: {fmt(r['p50_server'], 2)}x); time outside ONNX Runtime per request "
                           f"{fmt(r['non_ort_ms'], 2)}x; ORT time per request {fmt(r['ort_ms'], 2)}x."]
-        lines += ["", "ORT share, service: from "
-                      + ("(pmg_text_encode_duration_seconds + pmg_step_duration_seconds + the FSD histogram) sums"
-                         if rust["metrics_delta"]["fsd_histogram"] else
-                         "(pmg_text_encode_duration_seconds + pmg_step_duration_seconds) sums (the FSD graph has "
-                         "no histogram: a lower bound)")
-                      + " over the pmg_request_duration_seconds sum, to text + all stages from the responses' "
-                        "`timings` (FSD included, but also the UniPC arithmetic and slot packing: an upper bound) "
+        lines += ["", "ORT share, service: from the sums of the three graphs' call histograms "
+                      "(pmg_text_encode_duration_seconds + pmg_fsd_duration_seconds + pmg_step_duration_seconds) "
+                      "over the pmg_request_duration_seconds sum, to text + all stages from the responses' "
+                        "`timings` (also the UniPC arithmetic and slot packing: an upper bound) "
                         f"over the same ({fmt(rust['engine_ms_per_request'])} of "
                         f"{fmt(rust['request_ms_per_request'])} ms). Python: time inside InferenceSession.run "
                         "(all three graphs) over the generate_bundle call."]
@@ -560,8 +552,7 @@ def pool_single(rounds: list[dict]) -> dict:
         ortsum = sum(r["metrics_delta"]["ort_seconds"] for r in rounds)
         out["ort_share"] = ortsum / req if req else None
         out["ort_share_upper"] = out["engine_ms_per_request"] / out["request_ms_per_request"]
-        out["metrics_delta"] = {"fsd_histogram": rounds[0]["metrics_delta"]["fsd_histogram"],
-                                "request_seconds": req, "ort_seconds": ortsum}
+        out["metrics_delta"] = {"request_seconds": req, "ort_seconds": ortsum}
     else:  # Python
         out["ort_ms_per_request"] = float(np.mean([r["ort_ms_per_request"] for r in rounds]))
         out["ort_share"] = out["ort_ms_per_request"] / out["latency_ms"]["mean"]

@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Runs every test of the project: Python (models/), Rust (server/), end to end (tests/).
+# Runs every test of the project: Python (models/), Rust (server/), end to end and
+# reliability (tests/), the benchmark's smoke run, deploy/ checks and a short load test.
 # Installs what it needs first (Python packages from PyPI, Rust crates from crates.io).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -24,7 +25,14 @@ export PMG_BIN="$root/target/debug/pmg"
 echo "== tests/: end to end (bundle exported by models/, served by server/)"
 models/.venv/bin/python -m pytest -q -p no:cacheprovider tests/test_e2e.py
 
-echo "== deploy/: promtool checks, alert rule tests, dashboard metrics"
+echo "== tests/reliability/: overload, vanishing clients, SIGTERM under load, schemathesis"
+PMG_RELIABILITY_REPORT="$root/target/reliability.json" \
+  models/.venv/bin/python -m pytest -q -p no:cacheprovider tests/reliability
+
+echo "== bench/: the benchmark's smoke run (every request must get 200)"
+bash bench/run.sh --smoke --bin "$PMG_BIN" --out "$root/target/bench-smoke"
+
+echo "== deploy/: promtool checks, alert rule tests, dashboard metrics, hadolint, kubernetes-validate, compose schema"
 bash deploy/check.sh
 
 echo "== loadtest/: a short k6 run (HTTP and gRPC streaming) against the tiny bundle"

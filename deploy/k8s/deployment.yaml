@@ -80,24 +80,25 @@ spec:
               value: "300"
             - name: PMG_DRAIN_TIMEOUT
               value: "30"
-            # One ONNX Runtime intra-op thread per CPU of the limit (rounded
-            # up), so the runtime does not size its pool by the node's cores.
+            # One ONNX Runtime intra-op thread: the engine runs one graph call at
+            # a time, and on 2 cores 1 thread ran 1.7x faster than 2
+            # (docs/performance.md). A pod uses about one core; scale out with
+            # replicas (hpa.yaml), not threads.
             - name: PMG_THREADS
-              valueFrom:
-                resourceFieldRef:
-                  containerName: pmg
-                  resource: limits.cpu
-                  divisor: "1"
+              value: "1"
             - name: PMG_LOG_FORMAT
               value: json
             - name: RUST_LOG
               value: info
           resources:
+            # The request is what the engine thread can use (one core), so the
+            # HPA's 70% target is reached when the engine is busy; the limit
+            # leaves room for HTTP/gRPC and JSON work beside it.
             requests:
-              cpu: "2"
+              cpu: "1"
               memory: 2Gi
             limits:
-              cpu: "4"
+              cpu: "2"
               memory: 4Gi
           # Liveness answers as soon as the ports are bound; readiness only
           # once the model is loaded (and goes false again on SIGTERM).

@@ -302,22 +302,11 @@ def sample_with(
     return res
 
 
-def sample(
-    model: torch.nn.Module,
-    text_encoder: torch.nn.Module,
-    text: str,
-    n_frames: int,
-    given_frames: Sequence[int] = (),
-    given_values: np.ndarray | None = None,
-    stages: int = 3,
-    steps: int = 10,
-    guidance: float = 3.0,
-    noise: Sequence[np.ndarray] | None = None,
-    generator: torch.Generator | None = None,
-) -> SampleResult:
-    """The progressive loop on PyTorch modules (pmg.model.PMGModel, pmg.text.TextEncoder)."""
-    return sample_with(TorchRunner(model, text_encoder), text, n_frames, given_frames, given_values,
-                       stages, steps, guidance, noise, generator)
+def sample(model: torch.nn.Module, text_encoder: torch.nn.Module, *args, **kwargs) -> SampleResult:
+    """The progressive loop on PyTorch modules (pmg.model.PMGModel, pmg.text.TextEncoder).
+    The other arguments are sample_with's after the runner (passed on, so that its defaults
+    and checks are the only ones)."""
+    return sample_with(TorchRunner(model, text_encoder), *args, **kwargs)
 
 
 # --------------------------------------------------------------------------------------------
@@ -380,12 +369,10 @@ def generate_with(
     return GenerateResult(joints=joints, raw=raw, sample=res, transform=transform)
 
 
-def generate(model, text_encoder, text, n_frames, keyframes=(), mean=None, std=None,
-             contact_height=DEFAULT_CONTACT_HEIGHT, stages=3, steps=10, guidance=3.0,
-             noise=None, generator=None) -> GenerateResult:
-    """generate_with on PyTorch modules."""
-    return generate_with(TorchRunner(model, text_encoder), text, n_frames, keyframes, mean, std,
-                         contact_height, stages, steps, guidance, noise, generator)
+def generate(model: torch.nn.Module, text_encoder: torch.nn.Module, *args, **kwargs) -> GenerateResult:
+    """generate_with on PyTorch modules; the other arguments are generate_with's after the
+    runner."""
+    return generate_with(TorchRunner(model, text_encoder), *args, **kwargs)
 
 
 def generate_bundle(bundle, text, n_frames, keyframes=(), int8=False, **kw) -> GenerateResult:

@@ -460,6 +460,9 @@ fn open(
                 message: format!("ONNX Runtime cannot use the CUDA execution provider: {e}"),
             })?;
     }
+    // Idle pool threads that spin steal the core the next graph's call needs (three
+    // sessions run one after another): on 2 cores, 2 threads ran 1.35x faster without it.
+    b = b.with_intra_op_spinning(false).map_err(ort_err)?;
     if threads > 0 {
         b = b
             .with_intra_threads(threads)

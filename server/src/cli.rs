@@ -51,11 +51,12 @@ pub struct ModelArgs {
     /// The model bundle directory.
     #[arg(long, env = "PMG_BUNDLE")]
     pub bundle: PathBuf,
-    /// The ONNX Runtime shared library (default: ORT_DYLIB_PATH, else the system's).
+    /// The ONNX Runtime shared library (default: ORT_DYLIB_PATH; one of the two is required).
     #[arg(long, env = "PMG_ORT_DYLIB")]
     pub ort_dylib: Option<PathBuf>,
-    /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default).
-    #[arg(long, env = "PMG_THREADS", default_value_t = 0)]
+    /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default, one per
+    /// physical core). 1 by default: on 2 cores it ran 1.7x faster than 2 (docs/performance.md).
+    #[arg(long, env = "PMG_THREADS", default_value_t = 1)]
     pub threads: usize,
     /// Run the int8 variants of the graphs that have one.
     #[arg(long, env = "PMG_INT8")]

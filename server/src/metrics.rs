@@ -16,6 +16,8 @@ pub struct Metrics {
     pub request_seconds: HistogramVec,
     pub queue_seconds: Histogram,
     pub text_encode_seconds: Histogram,
+    /// One FSD (keyframe encoder) call, run at the start of each stage.
+    pub fsd_seconds: Histogram,
     /// labels: stage (1-based)
     pub stage_seconds: HistogramVec,
     pub step_seconds: Histogram,
@@ -70,6 +72,14 @@ impl Metrics {
             HistogramOpts::new(
                 "pmg_text_encode_duration_seconds",
                 "Text encoder call duration",
+            )
+            .buckets(seconds_buckets()),
+        )
+        .expect("metric");
+        let fsd_seconds = Histogram::with_opts(
+            HistogramOpts::new(
+                "pmg_fsd_duration_seconds",
+                "FSD (given-frame encoder) call duration, one per stage start (one batch)",
             )
             .buckets(seconds_buckets()),
         )
@@ -138,6 +148,7 @@ impl Metrics {
             Box::new(request_seconds.clone()),
             Box::new(queue_seconds.clone()),
             Box::new(text_encode_seconds.clone()),
+            Box::new(fsd_seconds.clone()),
             Box::new(stage_seconds.clone()),
             Box::new(step_seconds.clone()),
             Box::new(batch_size.clone()),
@@ -158,6 +169,7 @@ impl Metrics {
             request_seconds,
             queue_seconds,
             text_encode_seconds,
+            fsd_seconds,
             stage_seconds,
             step_seconds,
             batch_size,

@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use pmg_server::backend::{Backend, BackendConfig};
 use pmg_server::bundle::Bundle;
 use pmg_server::engine::{
-    self, EngineConfig, EngineHandle, NoiseSource, SubmitError, SubmitOptions,
+    self, EngineConfig, EngineHandle, EngineStats, NoiseSource, SubmitError, SubmitOptions,
 };
 use pmg_server::job::{GenerateRequest, GenerateResult, JobEvent, Keyframe, Pose};
 use pmg_server::metrics::METRICS;
@@ -129,12 +129,24 @@ fn wait_until(secs: u64, what: &str, cond: impl Fn() -> bool) {
 
 /// The engine's stats once it has no job left (a job's last event goes out
 /// just before the engine counts it as gone).
-fn settled(handle: &EngineHandle) -> pmg_server::engine::EngineStats {
+fn settled(handle: &EngineHandle) -> EngineStats {
     wait_until(10, "the engine has no job left", || {
         let s = handle.stats();
         s.running == 0 && s.queued == 0
     });
     handle.stats()
+}
+
+/// Submits `n` small jobs (40 frames, 6 steps) at once, waits for them all
+/// and returns the settled stats: how the engine grouped them.
+fn run_small_jobs(bundle: &Bundle, handle: &EngineHandle, n: u64) -> EngineStats {
+    let mut rxs: Vec<_> = (0..n)
+        .map(|i| handle.submit(simple(bundle, 40, 6, i)).unwrap())
+        .collect();
+    for rx in &mut rxs {
+        wait(rx);
+    }
+    settled(handle)
 }
 
 #[test]
@@ -254,13 +266,7 @@ fn max_batch_caps_jobs_per_call() {
         max_batch: 2,
         ..EngineConfig::default()
     });
-    let mut rxs: Vec<_> = (0..5)
-        .map(|i| handle.submit(simple(&bundle, 40, 6, i)).unwrap())
-        .collect();
-    for rx in &mut rxs {
-        wait(rx);
-    }
-    let stats = settled(&handle);
+    let stats = run_small_jobs(&bundle, &handle, 5);
     assert_eq!(stats.max_jobs_per_call, 2, "{stats:?}");
     assert_eq!(stats.finished, 5);
 }
@@ -273,13 +279,7 @@ fn the_frame_budget_caps_each_call() {
         max_batch_frames: 200,
         ..EngineConfig::default()
     });
-    let mut rxs: Vec<_> = (0..6)
-        .map(|i| handle.submit(simple(&bundle, 40, 6, i)).unwrap())
-        .collect();
-    for rx in &mut rxs {
-        wait(rx);
-    }
-    let stats = settled(&handle);
+    let stats = run_small_jobs(&bundle, &handle, 6);
     assert_eq!(stats.max_jobs_per_call, 2, "{stats:?}");
     assert_eq!(stats.max_cells_per_call, 160, "{stats:?}");
 

@@ -4,54 +4,18 @@
 
 mod common;
 
-use common::server;
+use common::{grpc_request, server};
 use pmg_server::api::grpc::proto::{self, generate_stream_response::Event};
-use serde_json::Value;
 use std::time::Duration;
 use tokio_stream::StreamExt;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
 
-/// The shared HTTP test request, as protobuf.
-fn request(frames: u32) -> proto::GenerateRequest {
-    let flat = |pose: &Value| -> Vec<f32> {
-        pose.as_array()
-            .unwrap()
-            .iter()
-            .flat_map(|j| {
-                j.as_array()
-                    .unwrap()
-                    .iter()
-                    .map(|v| v.as_f64().unwrap() as f32)
-            })
-            .collect()
-    };
-    let pose = flat(&common::pose());
-    proto::GenerateRequest {
-        text: "a person walks forward and waves".into(),
-        frames,
-        keyframes: vec![
-            proto::Keyframe {
-                frame: 0,
-                joints: pose.clone(),
-            },
-            proto::Keyframe {
-                frame: frames - 1,
-                joints: pose,
-            },
-        ],
-        stages: Some(3),
-        steps: Some(4),
-        seed: Some(42),
-        ..Default::default()
-    }
-}
-
 #[tokio::test(flavor = "multi_thread")]
 async fn unary_generate() {
     let mut client = common::grpc_client(server().grpc).await;
-    let response = client.generate(request(40)).await.expect("Generate");
+    let response = client.generate(grpc_request(40)).await.expect("Generate");
     assert!(response.metadata().get("x-request-id").is_some());
     let r = response.into_inner();
     assert_eq!(r.model_id, "pmg-tiny-random");
@@ -74,7 +38,7 @@ async fn unary_generate() {
 #[tokio::test(flavor = "multi_thread")]
 async fn features_on_request() {
     let mut client = common::grpc_client(server().grpc).await;
-    let mut req = request(24);
+    let mut req = grpc_request(24);
     req.formats = vec!["joints".into(), "features".into()];
     req.samples = Some(2);
     let r = client.generate(req).await.expect("Generate").into_inner();
@@ -89,7 +53,7 @@ async fn features_on_request() {
 #[tokio::test(flavor = "multi_thread")]
 async fn stream_sends_each_stage_then_the_unary_result() {
     let mut client = common::grpc_client(server().grpc).await;
-    let mut req = request(48);
+    let mut req = grpc_request(48);
     req.samples = Some(2);
     let mut stream = client
         .generate_stream(req.clone())
@@ -185,18 +149,15 @@ async fn health_follows_readiness() {
     };
     assert_eq!(check(&mut health).await, ServingStatus::NotServing as i32);
     let mut client = common::grpc_client(server.grpc_addr()).await;
-    let err = client.generate(request(20)).await.unwrap_err();
+    let err = client.generate(grpc_request(20)).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::Unavailable);
 
-    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 8, 8))
-        .await
-        .unwrap();
-    server.set_ready(engine).await.unwrap();
+    common::make_ready(&server, bundle, common::engine_config(8, 8)).await;
     assert_eq!(check(&mut health).await, ServingStatus::Serving as i32);
 
     server.begin_shutdown().await;
     assert_eq!(check(&mut health).await, ServingStatus::NotServing as i32);
-    let err = client.generate(request(20)).await.unwrap_err();
+    let err = client.generate(grpc_request(20)).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::Unavailable);
     assert_eq!(
         err.metadata().get("pmg-error-type").unwrap(),
@@ -235,7 +196,7 @@ async fn reflection_lists_the_services() {
 #[tokio::test(flavor = "multi_thread")]
 async fn client_deadlines_give_deadline_exceeded() {
     let mut client = common::grpc_client(server().grpc).await;
-    let mut req = request(196);
+    let mut req = grpc_request(196);
     req.steps = Some(50);
     req.samples = Some(8);
     let mut call = tonic::Request::new(req);
@@ -250,7 +211,7 @@ async fn grpc_requests_are_counted() {
     let labels = [("protocol", "grpc"), ("outcome", "ok")];
     let before = common::metrics_text(addrs).await;
     let mut client = common::grpc_client(addrs.grpc).await;
-    client.generate(request(20)).await.expect("Generate");
+    client.generate(grpc_request(20)).await.expect("Generate");
     let after = common::metrics_text(addrs).await;
     let name = "pmg_requests_total";
     assert!(common::metric(&after, name, &labels) > common::metric(&before, name, &labels));

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{assert_close, generate, http, request, server, without_timings};
+use common::{assert_close, generate, get_json, http, request, server, without_timings, Addrs};
 use pmg_server::api::ApiConfig;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -105,6 +105,14 @@ async fn a_missing_seed_is_chosen_and_reported() {
     assert!(body["seed"].is_u64());
 }
 
+/// A POST of `body` to /v1/generate that asks for an SSE stream.
+fn sse_request(addrs: &Addrs, body: &Value) -> reqwest::RequestBuilder {
+    http()
+        .post(addrs.url("/v1/generate"))
+        .header("accept", "text/event-stream")
+        .json(body)
+}
+
 /// Reads a whole SSE body into (event, data) pairs.
 async fn events(response: reqwest::Response) -> Vec<(String, Value)> {
     let text = response.text().await.expect("SSE body");
@@ -133,13 +141,7 @@ async fn sse_streams_stages_then_the_unary_result() {
     let addrs = server();
     let mut req = request(48);
     req["samples"] = json!(2);
-    let response = http()
-        .post(addrs.url("/v1/generate"))
-        .header("accept", "text/event-stream")
-        .json(&req)
-        .send()
-        .await
-        .unwrap();
+    let response = sse_request(addrs, &req).send().await.unwrap();
     assert_eq!(response.status(), StatusCode::OK);
     assert!(response.headers()["content-type"]
         .to_str()
@@ -200,13 +202,7 @@ async fn sse_streams_stages_then_the_unary_result() {
 async fn sse_request_errors_are_plain_json() {
     let mut req = request(40);
     req["frames"] = json!(5);
-    let response = http()
-        .post(server().url("/v1/generate"))
-        .header("accept", "text/event-stream")
-        .json(&req)
-        .send()
-        .await
-        .unwrap();
+    let response = sse_request(server(), &req).send().await.unwrap();
     assert_eq!(response.status(), StatusCode::BAD_REQUEST);
     let body: Value = response.json().await.unwrap();
     assert_eq!(body["field"], "frames");
@@ -214,14 +210,7 @@ async fn sse_request_errors_are_plain_json() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn model_info_summarises_the_manifest() {
-    let info: Value = http()
-        .get(server().url("/v1/model"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let info = get_json(server().url("/v1/model")).await;
     assert_eq!(info["model_id"], "pmg-tiny-random");
     assert_eq!(info["motion"]["fps"], 20.0);
     assert_eq!(info["motion"]["joints"], 22);
@@ -269,19 +258,23 @@ async fn metrics_count_requests() {
             > common::metric(&before, hist, &[("protocol", "http")])
     );
     assert!(after.contains("pmg_in_flight_requests"));
+    // Each ONNX graph the request ran has its call-duration histogram.
+    for graph in [
+        "pmg_text_encode_duration_seconds_count",
+        "pmg_fsd_duration_seconds_count",
+        "pmg_step_duration_seconds_count",
+    ] {
+        assert!(
+            common::metric(&after, graph, &[]) > common::metric(&before, graph, &[]),
+            "{graph} did not grow:\n{after}"
+        );
+    }
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn openapi_documents_what_the_server_accepts() {
     let addrs = server();
-    let doc: Value = http()
-        .get(addrs.url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = get_json(addrs.url("/openapi.json")).await;
     assert!(doc["openapi"].as_str().unwrap().starts_with("3."));
     for path in [
         "/v1/generate",
@@ -388,10 +381,7 @@ async fn lifecycle_not_ready_ready_deadline_shutting_down() {
         ..ApiConfig::default()
     };
     let server = common::start_server(bundle.clone(), config).await;
-    let addrs = common::Addrs {
-        http: server.http_addr(),
-        grpc: server.grpc_addr(),
-    };
+    let addrs = Addrs::of(&server);
     let status_of = |path: &'static str| {
         let url = addrs.url(path);
         async move { http().get(url).send().await.unwrap().status() }
@@ -403,10 +393,7 @@ async fn lifecycle_not_ready_ready_deadline_shutting_down() {
     assert_eq!(status, StatusCode::SERVICE_UNAVAILABLE);
     assert_eq!(body["type"], "not_ready");
 
-    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 8, 8))
-        .await
-        .unwrap();
-    server.set_ready(engine).await.unwrap();
+    common::make_ready(&server, bundle, common::engine_config(8, 8)).await;
     assert_eq!(status_of("/readyz").await, StatusCode::OK);
 
     let mut slow = request(196);
@@ -417,13 +404,7 @@ async fn lifecycle_not_ready_ready_deadline_shutting_down() {
     assert_eq!(body["type"], "deadline_exceeded");
 
     // After the stream has started, the deadline is an error event.
-    let response = http()
-        .post(addrs.url("/v1/generate"))
-        .header("accept", "text/event-stream")
-        .json(&slow)
-        .send()
-        .await
-        .unwrap();
+    let response = sse_request(&addrs, &slow).send().await.unwrap();
     assert_eq!(response.status(), StatusCode::OK);
     let streamed = events(response).await;
     let (name, data) = streamed.last().expect("an event");
@@ -441,23 +422,14 @@ async fn lifecycle_not_ready_ready_deadline_shutting_down() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_full_queue_is_429_with_retry_after() {
-    let bundle = common::load_bundle();
-    let server = common::start_server(bundle.clone(), ApiConfig::default()).await;
     // One job runs, one waits; the rest must be refused.
-    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 1, 1))
-        .await
-        .unwrap();
-    server.set_ready(engine).await.unwrap();
-    let addrs = common::Addrs {
-        http: server.http_addr(),
-        grpc: server.grpc_addr(),
-    };
+    let r = common::start_ready(ApiConfig::default(), common::engine_config(1, 1)).await;
     // Long enough (about a second) that all requests arrive while the first runs.
     let mut heavy = request(196);
     heavy["steps"] = json!(20);
     heavy["samples"] = json!(8);
     let calls = (0..6).map(|_| {
-        let (addrs, heavy) = (addrs.clone(), heavy.clone());
+        let (addrs, heavy) = (r.addrs.clone(), heavy.clone());
         tokio::spawn(async move { generate(&addrs, &heavy).await })
     });
     let mut refused = 0;
@@ -475,26 +447,17 @@ async fn a_full_queue_is_429_with_retry_after() {
         refused >= 1,
         "with a queue of one, 6 concurrent heavy requests see a 429"
     );
-    server.stop(Duration::from_secs(60)).await.unwrap();
+    r.server.stop(Duration::from_secs(60)).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn shutdown_drains_in_flight_requests() {
-    let bundle = common::load_bundle();
-    let server = common::start_server(bundle.clone(), ApiConfig::default()).await;
-    let engine = tokio::task::spawn_blocking(move || common::start_engine(bundle, 8, 8))
-        .await
-        .unwrap();
-    server.set_ready(engine).await.unwrap();
-    let url = format!("http://{}/v1/generate", server.http_addr());
+    let r = common::start_ready(ApiConfig::default(), common::engine_config(8, 8)).await;
     let mut req = request(120);
     req["steps"] = json!(20);
     req["stages"] = json!(3);
-    let mut response = http()
-        .post(url)
-        .header("accept", "text/event-stream")
+    let mut response = sse_request(&r.addrs, &req)
         .header("x-request-id", "drain-test-1")
-        .json(&req)
         .send()
         .await
         .unwrap();
@@ -502,7 +465,7 @@ async fn shutdown_drains_in_flight_requests() {
     // The first stage event proves the job is running; then shut down.
     let first = response.chunk().await.unwrap().expect("a first event");
     assert!(String::from_utf8_lossy(&first).contains("event: stage"));
-    let stopping = tokio::spawn(server.stop(Duration::from_secs(60)));
+    let stopping = tokio::spawn(r.server.stop(Duration::from_secs(60)));
     let rest = events(response).await;
     let (name, data) = rest.last().expect("more events");
     assert_eq!(name, "done", "the in-flight request finished: {data}");

@@ -11,7 +11,7 @@ mod common;
 use common::{eventually, http, long_grpc_request, long_request, Running};
 use pmg_server::api::auth::ApiKey;
 use pmg_server::api::ApiConfig;
-use pmg_server::engine::EngineConfig;
+use pmg_server::engine::{EngineConfig, EngineStats};
 use pmg_server::metrics::METRICS;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -34,15 +34,18 @@ async fn job_running(r: &Running) {
     .await;
 }
 
+/// The engine's stats once `cond` holds for them (within 10 s).
+async fn stats_once(r: &Running, what: &str, cond: impl Fn(&EngineStats) -> bool) -> EngineStats {
+    eventually(10, what, || cond(&r.engine.stats())).await;
+    r.engine.stats()
+}
+
 /// After the client left: the engine dropped the job as cancelled.
 async fn dropped_as_cancelled(r: &Running, global_before: u64) {
-    let engine = r.engine.clone();
-    eventually(10, "the engine has no job left", move || {
-        let s = engine.stats();
+    let stats = stats_once(r, "the engine has no job left", |s| {
         s.running == 0 && s.queued == 0
     })
     .await;
-    let stats = r.engine.stats();
     assert_eq!(
         (stats.cancelled, stats.finished, stats.expired),
         (1, 0, 0),
@@ -54,45 +57,57 @@ async fn dropped_as_cancelled(r: &Running, global_before: u64) {
     assert!(text.contains("\npmg_engine_jobs "), "the gauge is exported");
 }
 
-#[tokio::test(flavor = "multi_thread")]
-async fn a_plain_http_client_that_disconnects_cancels_its_job() {
+/// The tests below: on a fresh server a client starts a long job and goes
+/// away (`leave`, which returns once it has gone and hands back what it
+/// keeps); then the engine must have dropped the job as cancelled.
+async fn leaving_cancels<T>(leave: impl AsyncFnOnce(&Running) -> T) -> (Running, T) {
     let r = ready(ApiConfig::default()).await;
     let before = METRICS.cancelled.get();
-    let stream = common::raw_post(r.addrs.http, &long_request(), "application/json").await;
-    job_running(&r).await;
-    drop(stream);
+    let kept = leave(&r).await;
     dropped_as_cancelled(&r, before).await;
+    (r, kept)
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_plain_http_client_that_disconnects_cancels_its_job() {
+    let (r, ()) = leaving_cancels(async |r: &Running| {
+        let stream = common::raw_post(r.addrs.http, &long_request(), "application/json").await;
+        job_running(r).await;
+        drop(stream);
+    })
+    .await;
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn an_sse_client_that_disconnects_cancels_its_job() {
-    let r = ready(ApiConfig::default()).await;
-    let before = METRICS.cancelled.get();
-    let mut stream = common::raw_post(r.addrs.http, &long_request(), "text/event-stream").await;
-    common::read_until(&mut stream, "event: stage", 30).await;
-    drop(stream);
-    dropped_as_cancelled(&r, before).await;
+    let (r, ()) = leaving_cancels(async |r: &Running| {
+        let mut stream = common::raw_post(r.addrs.http, &long_request(), "text/event-stream").await;
+        common::read_until(&mut stream, "event: stage", 30).await;
+        drop(stream);
+    })
+    .await;
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_dropped_grpc_stream_cancels_its_job() {
-    let r = ready(ApiConfig::default()).await;
-    let before = METRICS.cancelled.get();
-    let mut client = common::grpc_client(r.addrs.grpc).await;
-    let mut stream = client
-        .generate_stream(long_grpc_request())
-        .await
-        .expect("GenerateStream")
-        .into_inner();
-    stream
-        .next()
-        .await
-        .expect("a first message")
-        .expect("a stage update");
-    drop(stream);
-    dropped_as_cancelled(&r, before).await;
+    let (r, mut client) = leaving_cancels(async |r: &Running| {
+        let mut client = common::grpc_client(r.addrs.grpc).await;
+        let mut stream = client
+            .generate_stream(long_grpc_request())
+            .await
+            .expect("GenerateStream")
+            .into_inner();
+        stream
+            .next()
+            .await
+            .expect("a first message")
+            .expect("a stage update");
+        drop(stream);
+        client
+    })
+    .await;
     // the connection is still fine
     client
         .generate(common::grpc_request(20))
@@ -103,13 +118,13 @@ async fn a_dropped_grpc_stream_cancels_its_job() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn an_abandoned_unary_grpc_call_cancels_its_job() {
-    let r = ready(ApiConfig::default()).await;
-    let before = METRICS.cancelled.get();
-    let mut client = common::grpc_client(r.addrs.grpc).await;
-    let call = tokio::spawn(async move { client.generate(long_grpc_request()).await });
-    job_running(&r).await;
-    call.abort();
-    dropped_as_cancelled(&r, before).await;
+    let (r, ()) = leaving_cancels(async |r: &Running| {
+        let mut client = common::grpc_client(r.addrs.grpc).await;
+        let call = tokio::spawn(async move { client.generate(long_grpc_request()).await });
+        job_running(r).await;
+        call.abort();
+    })
+    .await;
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 
@@ -124,9 +139,7 @@ async fn a_deadline_drops_the_engine_job_http_and_grpc() {
     let (status, _, body) = common::generate(&r.addrs, &long_request()).await;
     assert_eq!(status, StatusCode::GATEWAY_TIMEOUT, "{body}");
     assert_eq!(body["type"], "deadline_exceeded");
-    let engine = r.engine.clone();
-    eventually(10, "the expired job left the engine", move || {
-        let s = engine.stats();
+    stats_once(&r, "the expired job left the engine", |s| {
         s.running == 0 && s.expired == 1
     })
     .await;
@@ -136,13 +149,10 @@ async fn a_deadline_drops_the_engine_job_http_and_grpc() {
     call.set_timeout(Duration::from_millis(300));
     let err = client.generate(call).await.unwrap_err();
     assert_eq!(err.code(), tonic::Code::DeadlineExceeded, "{err:?}");
-    let engine = r.engine.clone();
-    eventually(10, "the expired job left the engine", move || {
-        let s = engine.stats();
+    let stats = stats_once(&r, "the expired job left the engine", |s| {
         s.running == 0 && s.expired == 2
     })
     .await;
-    let stats = r.engine.stats();
     assert_eq!((stats.finished, stats.cancelled), (0, 0), "{stats:?}");
     assert!(METRICS.expired.get() >= expired + 2);
     r.server.stop(Duration::from_secs(10)).await.unwrap();
@@ -150,15 +160,7 @@ async fn a_deadline_drops_the_engine_job_http_and_grpc() {
 
 #[tokio::test(flavor = "multi_thread")]
 async fn a_full_queue_is_resource_exhausted_over_grpc() {
-    let r = common::start_ready(
-        ApiConfig::default(),
-        EngineConfig {
-            queue_capacity: 1,
-            max_batch: 1,
-            ..EngineConfig::default()
-        },
-    )
-    .await;
+    let r = common::start_ready(ApiConfig::default(), common::engine_config(1, 1)).await;
     // one running, one waiting: the queue is full
     let running = common::raw_post(r.addrs.http, &long_request(), "application/json").await;
     job_running(&r).await;
@@ -179,13 +181,8 @@ async fn a_full_queue_is_resource_exhausted_over_grpc() {
     assert_eq!(headers["retry-after"], "1");
 
     drop((running, waiting));
-    let engine = r.engine.clone();
-    eventually(10, "both jobs dropped", move || {
-        let s = engine.stats();
-        s.running == 0 && s.queued == 0
-    })
-    .await;
-    assert_eq!(r.engine.stats().cancelled, 2);
+    let stats = stats_once(&r, "both jobs dropped", |s| s.running == 0 && s.queued == 0).await;
+    assert_eq!(stats.cancelled, 2);
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 
@@ -266,14 +263,7 @@ async fn the_api_key_guards_v1_over_http() {
         let response = http().get(url(path)).send().await.unwrap();
         assert_eq!(response.status(), StatusCode::OK, "{path}");
     }
-    let doc: Value = http()
-        .get(url("/openapi.json"))
-        .send()
-        .await
-        .unwrap()
-        .json()
-        .await
-        .unwrap();
+    let doc = common::get_json(url("/openapi.json")).await;
     assert_eq!(
         doc["components"]["securitySchemes"]["bearer"]["scheme"],
         "bearer"
@@ -335,7 +325,8 @@ async fn the_api_key_guards_the_grpc_service() {
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 
-fn preflight(url: String, origin: &str) -> reqwest::RequestBuilder {
+/// A CORS preflight from `origin` for a POST with a key.
+async fn preflight(url: String, origin: &str) -> reqwest::Response {
     http()
         .request(reqwest::Method::OPTIONS, url)
         .header("origin", origin)
@@ -344,19 +335,21 @@ fn preflight(url: String, origin: &str) -> reqwest::RequestBuilder {
             "access-control-request-headers",
             "content-type, authorization",
         )
+        .send()
+        .await
+        .unwrap()
+}
+
+/// The origin an answer lets read it, if any.
+fn allowed_origin(response: &reqwest::Response) -> Option<&reqwest::header::HeaderValue> {
+    response.headers().get("access-control-allow-origin")
 }
 
 #[tokio::test(flavor = "multi_thread")]
 async fn cors_is_off_unless_origins_are_given() {
     let addrs = common::server();
-    let response = preflight(addrs.url("/v1/generate"), "https://app.example")
-        .send()
-        .await
-        .unwrap();
-    assert!(response
-        .headers()
-        .get("access-control-allow-origin")
-        .is_none());
+    let response = preflight(addrs.url("/v1/generate"), "https://app.example").await;
+    assert!(allowed_origin(&response).is_none());
     let response = http()
         .get(addrs.url("/v1/model"))
         .header("origin", "https://app.example")
@@ -364,10 +357,7 @@ async fn cors_is_off_unless_origins_are_given() {
         .await
         .unwrap();
     assert_eq!(response.status(), StatusCode::OK);
-    assert!(response
-        .headers()
-        .get("access-control-allow-origin")
-        .is_none());
+    assert!(allowed_origin(&response).is_none());
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -380,10 +370,7 @@ async fn cors_allows_the_configured_origins_only() {
     .await;
     for origin in ["https://app.example", "http://localhost:3000"] {
         // a preflight needs no key
-        let response = preflight(r.addrs.url("/v1/generate"), origin)
-            .send()
-            .await
-            .unwrap();
+        let response = preflight(r.addrs.url("/v1/generate"), origin).await;
         assert!(response.status().is_success(), "{}", response.status());
         let h = response.headers();
         assert_eq!(h["access-control-allow-origin"], origin);
@@ -405,14 +392,8 @@ async fn cors_allows_the_configured_origins_only() {
         assert_eq!(response.status(), StatusCode::UNAUTHORIZED);
         assert_eq!(response.headers()["access-control-allow-origin"], origin);
     }
-    let response = preflight(r.addrs.url("/v1/generate"), "https://evil.example")
-        .send()
-        .await
-        .unwrap();
-    assert!(response
-        .headers()
-        .get("access-control-allow-origin")
-        .is_none());
+    let response = preflight(r.addrs.url("/v1/generate"), "https://evil.example").await;
+    assert!(allowed_origin(&response).is_none());
     r.server.stop(Duration::from_secs(10)).await.unwrap();
 }
 

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{generate, pose, request, server};
+use common::{flat_pose, generate, pose, request, server};
 use pmg_server::api::grpc::proto;
 use reqwest::StatusCode;
 use serde_json::{json, Value};
@@ -410,20 +410,6 @@ fn grpc_request(keyframe: Vec<f32>) -> proto::GenerateRequest {
         }],
         ..Default::default()
     }
-}
-
-fn flat_pose() -> Vec<f32> {
-    pose()
-        .as_array()
-        .unwrap()
-        .iter()
-        .flat_map(|j| {
-            j.as_array()
-                .unwrap()
-                .iter()
-                .map(|v| v.as_f64().unwrap() as f32)
-        })
-        .collect()
 }
 
 #[tokio::test(flavor = "multi_thread")]

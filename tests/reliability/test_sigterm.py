@@ -1,6 +1,12 @@
 """SIGTERM during load: every request the service had accepted before the signal (sent
 and queued, or already being answered) completes with 200; requests sent after the signal
-get 503 or a refused connection; the process exits 0 within the drain timeout.
+get 503 or a connection-level refusal; the process exits 0 within the drain timeout.
+
+A request sent after the signal may also meet the end of the drain: once nothing is in
+flight the listeners close, and a connection the kernel had queued but the service never
+read is reset (the client sees ConnectionResetError, BrokenPipeError or RemoteDisconnected
+while sending). Such a request was never accepted, so it counts as refused, like
+ConnectionRefusedError; a request sent before the signal must still end in 200.
 
 Each request uses a fresh connection (Connection: close), so "after the signal" is a new
 connection, as a new client would make. Requests sent within GRACE s of the signal on
@@ -19,6 +25,8 @@ from conftest import REPORT, Service, request_body
 CLIENTS = 6
 DRAIN = 20
 GRACE = 0.25
+# How a connection the service never accepted ends, seen from the client.
+REFUSED = ("ConnectionRefusedError", "ConnectionResetError", "BrokenPipeError", "RemoteDisconnected")
 MEDIUM = dict(frames=196, stages=3, steps=50, samples=2)
 
 
@@ -96,6 +104,6 @@ def test_sigterm_drains_accepted_requests_and_refuses_new_ones():
     assert spanning, "no accepted request was in flight at the signal: the test proves nothing"
     bad_before = [r for r in before if r[2] != 200]
     assert not bad_before, f"accepted requests that did not end in 200: {tally(bad_before)}\n{log_tail}"
-    bad_after = [r for r in after if r[2] not in (503, "ConnectionRefusedError")]
+    bad_after = [r for r in after if r[2] != 503 and r[2] not in REFUSED]
     assert not bad_after, f"requests after the signal got {tally(bad_after)} (want 503 or refused)"
     assert during_drain, "no request was tried after the signal while the service drained"

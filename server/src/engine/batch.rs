@@ -217,7 +217,10 @@ impl Batcher {
             row += self.jobs[i].rows();
         }
         let _span = tracing::debug_span!("fsd", jobs = idx.len(), rows = b).entered();
-        match backend.fsd(&self.fsd_in, &mut self.fsd_out) {
+        let t0 = Instant::now();
+        let res = backend.fsd(&self.fsd_in, &mut self.fsd_out);
+        METRICS.fsd_seconds.observe(t0.elapsed().as_secs_f64());
+        match res {
             Ok(()) => {
                 for (&i, &r0) in idx.iter().zip(&offsets) {
                     self.jobs[i].read_fsd(&self.fsd_out, r0, l, dims.d_model, uncond);

@@ -85,15 +85,17 @@ pub fn load_bundle() -> Arc<Bundle> {
     )
 }
 
+/// An engine config with this queue and batch size, the rest default.
+pub fn engine_config(queue_capacity: usize, max_batch: usize) -> EngineConfig {
+    EngineConfig {
+        queue_capacity,
+        max_batch,
+        ..EngineConfig::default()
+    }
+}
+
 pub fn start_engine(bundle: Arc<Bundle>, queue_capacity: usize, max_batch: usize) -> EngineHandle {
-    start_engine_with(
-        bundle,
-        EngineConfig {
-            queue_capacity,
-            max_batch,
-            ..EngineConfig::default()
-        },
-    )
+    start_engine_with(bundle, engine_config(queue_capacity, max_batch))
 }
 
 /// An engine with `config` (the library and one intra-op thread filled in).
@@ -119,22 +121,29 @@ pub struct Running {
 pub async fn start_ready(config: ApiConfig, engine: EngineConfig) -> Running {
     let bundle = load_bundle();
     let server = start_server(bundle.clone(), config).await;
-    let handle = tokio::task::spawn_blocking(move || start_engine_with(bundle, engine))
+    let engine = make_ready(&server, bundle, engine).await;
+    Running {
+        addrs: Addrs::of(&server),
+        server,
+        engine,
+    }
+}
+
+/// Starts an engine with `config` and makes `server` ready with it. The start
+/// runs on a blocking thread: loading the graphs must not stall the runtime.
+pub async fn make_ready(
+    server: &Server,
+    bundle: Arc<Bundle>,
+    config: EngineConfig,
+) -> EngineHandle {
+    let engine = tokio::task::spawn_blocking(move || start_engine_with(bundle, config))
         .await
         .expect("engine start-up");
     server
-        .set_ready(handle.clone())
+        .set_ready(engine.clone())
         .await
         .expect("first engine");
-    let addrs = Addrs {
-        http: server.http_addr(),
-        grpc: server.grpc_addr(),
-    };
-    Running {
-        server,
-        engine: handle,
-        addrs,
-    }
+    engine
 }
 
 /// Polls `cond` every 20 ms for up to `secs` seconds; panics with `what` when
@@ -168,6 +177,13 @@ pub struct Addrs {
 }
 
 impl Addrs {
+    pub fn of(server: &Server) -> Addrs {
+        Addrs {
+            http: server.http_addr(),
+            grpc: server.grpc_addr(),
+        }
+    }
+
     pub fn url(&self, path: &str) -> String {
         format!("http://{}{path}", self.http)
     }
@@ -185,17 +201,8 @@ pub fn server() -> &'static Addrs {
                 .build()
                 .expect("a tokio runtime for the test server");
             runtime.block_on(async move {
-                let bundle = load_bundle();
-                let server = start_server(bundle.clone(), ApiConfig::default()).await;
-                let engine = tokio::task::spawn_blocking(move || start_engine(bundle, 64, 8))
-                    .await
-                    .expect("engine start-up");
-                server.set_ready(engine).await.expect("first engine");
-                let addrs = Addrs {
-                    http: server.http_addr(),
-                    grpc: server.grpc_addr(),
-                };
-                let _ = tx.send(addrs);
+                let running = start_ready(ApiConfig::default(), engine_config(64, 8)).await;
+                let _ = tx.send(running.addrs.clone());
                 // Serve until the test process exits.
                 std::future::pending::<()>().await;
             });
@@ -207,6 +214,11 @@ pub fn server() -> &'static Addrs {
 
 pub fn http() -> reqwest::Client {
     reqwest::Client::new()
+}
+
+/// GETs `url` and reads the body as JSON.
+pub async fn get_json(url: String) -> Value {
+    http().get(url).send().await.unwrap().json().await.unwrap()
 }
 
 pub async fn grpc_channel(addr: SocketAddr) -> Channel {
@@ -349,10 +361,9 @@ pub fn without_timings(mut response: Value) -> Value {
     response
 }
 
-/// `request(frames)` as protobuf (keyframes at 0 and frames-1).
-pub fn grpc_request(frames: u32) -> pmg_server::api::grpc::proto::GenerateRequest {
-    use pmg_server::api::grpc::proto;
-    let pose: Vec<f32> = pose()
+/// `pose()` flat, as the protobuf messages carry it (66 values).
+pub fn flat_pose() -> Vec<f32> {
+    pose()
         .as_array()
         .expect("a pose")
         .iter()
@@ -363,7 +374,13 @@ pub fn grpc_request(frames: u32) -> pmg_server::api::grpc::proto::GenerateReques
                 .map(|v| v.as_f64().expect("a number") as f32)
                 .collect::<Vec<_>>()
         })
-        .collect();
+        .collect()
+}
+
+/// `request(frames)` as protobuf (keyframes at 0 and frames-1).
+pub fn grpc_request(frames: u32) -> pmg_server::api::grpc::proto::GenerateRequest {
+    use pmg_server::api::grpc::proto;
+    let pose = flat_pose();
     proto::GenerateRequest {
         text: "a person walks forward and waves".into(),
         frames,
