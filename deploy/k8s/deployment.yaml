@@ -81,7 +81,7 @@ spec:
             - name: PMG_DRAIN_TIMEOUT
               value: "30"
             # One ONNX Runtime intra-op thread: the engine runs one graph call at
-            # a time, and on 2 cores 1 thread ran 1.7x faster than 2
+            # a time, and on 2 cores 1 thread ran 1.3x faster than 2
             # (docs/performance.md). A pod uses about one core; scale out with
             # replicas (hpa.yaml), not threads.
             - name: PMG_THREADS

@@ -461,7 +461,7 @@ fn open(
             })?;
     }
     // Idle pool threads that spin steal the core the next graph's call needs (three
-    // sessions run one after another): on 2 cores, 2 threads ran 1.35x faster without it.
+    // sessions run one after another): on 2 cores, 2 threads ran 1.3-1.5x faster without it.
     b = b.with_intra_op_spinning(false).map_err(ort_err)?;
     if threads > 0 {
         b = b

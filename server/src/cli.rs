@@ -55,7 +55,7 @@ pub struct ModelArgs {
     #[arg(long, env = "PMG_ORT_DYLIB")]
     pub ort_dylib: Option<PathBuf>,
     /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default, one per
-    /// physical core). 1 by default: on 2 cores it ran 1.7x faster than 2 (docs/performance.md).
+    /// physical core). 1 by default: on 2 cores it ran 1.3x faster than 2 (docs/performance.md).
     #[arg(long, env = "PMG_THREADS", default_value_t = 1)]
     pub threads: usize,
     /// Run the int8 variants of the graphs that have one.
