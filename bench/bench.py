@@ -164,7 +164,7 @@ class Server:
     """One `pmg serve` on free local ports; stopped with SIGTERM (then SIGKILL)."""
 
     def __init__(self, bin_path: str, bundle: str, ort: str, threads: int, max_batch: int | None,
-                 queue_capacity: int | None, log_path: Path, drain: int = 5):
+                 queue_capacity: int | None, log_path: Path, drain: int = 5, int8: bool = False):
         self.http_port, self.grpc_port = free_port(), free_port()
         while self.grpc_port == self.http_port:
             self.grpc_port = free_port()
@@ -175,6 +175,8 @@ class Server:
             cmd += ["--max-batch", str(max_batch)]
         if queue_capacity is not None:
             cmd += ["--queue-capacity", str(queue_capacity)]
+        if int8:
+            cmd += ["--int8"]
         self.cmd = cmd
         self.drain = drain
         self.log_path = log_path
@@ -374,14 +376,17 @@ def single_requests(server: Server, body: bytes, warmup: int, reps: int, timeout
         t1 = time.perf_counter()
         if r.status != 200:
             raise RuntimeError(f"POST /v1/generate: {r.status} {data[:500]!r}")
-        return (t1 - t0) * 1e3, json.loads(data)["timings"]
+        return (t1 - t0) * 1e3, json.loads(data)
 
-    for _ in range(warmup):
+    # The motion itself, for comparing variants (the same body and seed every time).
+    joints = one()[1]["samples"][0]["joints"]
+    for _ in range(warmup - 1):
         one()
     m0 = server.metrics()
     lat, server_ms, engine_ms = [], [], []
     for _ in range(reps):
-        ms, timings = one()
+        ms, answer = one()
+        timings = answer["timings"]
         lat.append(ms)
         server_ms.append(timings["total_ms"])
         # The engine's time on the request: text encoding and every stage (FSD, denoiser
@@ -393,6 +398,7 @@ def single_requests(server: Server, body: bytes, warmup: int, reps: int, timeout
     req_ms = d["request_seconds"] * 1e3 / reps if reps else None
     return {
         "reps": reps,
+        "joints": joints,
         "latencies_ms": lat,
         "latency_ms": {"p50": pct(lat, 50), "mean": float(np.mean(lat)), "min": float(np.min(lat)),
                        "p95": pct(lat, 95)},
@@ -531,13 +537,31 @@ def markdown(res: dict) -> str:
                             for g, v in py["ort_ms_per_graph"].items())
             lines.append(f"Python ORT time per request by graph: {per}.")
         lines.append("")
+        i8 = s.get("int8")
+        if i8:
+            r = res["ratios"]["fp32_over_int8"]
+            d = res["int8_motion_difference_m"]
+            lines += ["## One request at a time: the service's int8 graphs vs fp32", "",
+                      f"`pmg serve --int8` runs the int8 variants of {', '.join(res['config']['int8_graphs'])}"
+                      + ("" if len(res["config"]["int8_graphs"]) == 3 else " (the other graphs stay fp32)")
+                      + f"; each round measures fp32 and then int8, {i8['reps']} requests each in all.", "",
+                      "| | p50 ms | mean ms | ORT ms / request |", "|---|---|---|---|",
+                      f"| fp32 | {fmt(rust['latency_ms']['p50'])} | {fmt(rust['latency_ms']['mean'])} | "
+                      f"{fmt(rust['ort_ms_per_request'])} |",
+                      f"| int8 | {fmt(i8['latency_ms']['p50'])} | {fmt(i8['latency_ms']['mean'])} | "
+                      f"{fmt(i8['ort_ms_per_request'])} |", "",
+                      f"fp32 / int8, paired within each round, median over the rounds: p50 latency "
+                      f"{fmt(r['p50_client'], 2)}x{spread(r['p50_client_rounds'])}; ORT time per request "
+                      f"{fmt(r['ort_ms'], 2)}x{spread(r['ort_ms_rounds'])}. The same request and seed give joints "
+                      f"that differ by max {d['max'] * 100:.2f} cm, mean {d['mean'] * 100:.2f} cm (int8 against "
+                      "fp32, over all frames and joints).", ""]
     return "\n".join(lines)
 
 
 def pool_single(rounds: list[dict]) -> dict:
     """Single-request results of several rounds -> one (latencies pooled, per-request means)."""
     if len(rounds) == 1:
-        return rounds[0]
+        return {k: v for k, v in rounds[0].items() if k != "joints"}
     lat = [x for r in rounds for x in r["latencies_ms"]]
     n = len(lat)
     out = {"reps": n, "latencies_ms": lat,
@@ -589,6 +613,9 @@ def main(argv=None) -> int:
     ap.add_argument("--guidance", type=float, default=None, help="default: the bundle's")
     ap.add_argument("--skip-load", action="store_true")
     ap.add_argument("--skip-python", action="store_true")
+    ap.add_argument("--skip-int8", action="store_true",
+                    help="skip the service's int8-vs-fp32 single-request comparison (run when the bundle "
+                         "has int8 graphs)")
     ap.add_argument("--smoke", action="store_true",
                     help="CI: 1 round, concurrency 1,4, 2 s points, 3 reps; fails on any non-200")
     ap.add_argument("--out", default=str(ROOT / "bench" / "results"), help="directory for <date>.json and .md")
@@ -610,6 +637,8 @@ def main(argv=None) -> int:
     manifest = json.loads((bundle / "manifest.json").read_text())
     defaults = manifest["defaults"]
     ort = args.ort_dylib or default_ort()
+    # Graphs with an int8 variant: `pmg serve --int8` runs these (the others stay fp32).
+    int8_graphs = [g for g, spec in manifest["graphs"].items() if spec.get("int8")]
     conc = [int(c) for c in args.concurrency.split(",") if c.strip()]
     rounds = max(1, args.rounds)
 
@@ -637,7 +666,7 @@ def main(argv=None) -> int:
                    "frames": req["frames"], "keyframes": len(req.get("keyframes") or []), "stages": req["stages"],
                    "steps": req["steps"], "guidance": req["guidance"], "concurrency": conc,
                    "duration_s": args.duration, "warmup_s": args.warmup, "reps_per_round": args.reps,
-                   "smoke": args.smoke, "server_defaults": {
+                   "smoke": args.smoke, "int8_graphs": int8_graphs, "server_defaults": {
                        f: server_default(bin_path, f) for f in ("max-batch", "queue-capacity", "max-queue-delay-ms",
                                                                 "max-batch-frames")}},
         "bin_sha256": sha256(bin_path),
@@ -690,15 +719,21 @@ def main(argv=None) -> int:
             rows.append(r)
         res["ratios"]["batching_on_over_off"] = rows
 
-    # 2. single request: service, then Python (never both at once), alternating by round ----
+    # 2. single request: service, its int8 variant, then Python (never two at once) --------
     py_exe = os.environ.get("PMG_PYTHON", str(ROOT / "models" / ".venv" / "bin" / "python"))
-    rust_rounds, py_rounds = [], []
+    rust_rounds, int8_rounds, py_rounds = [], [], []
     for rnd in range(rounds):
         log(f"round {rnd + 1}/{rounds}: single requests, the service")
         with Server(bin_path, str(bundle), ort, args.threads, args.max_batch, args.queue_capacity,
                     logs / "server-single.log") as srv:
             rust_rounds.append(single_requests(srv, body, args.single_warmup, args.reps, args.timeout))
         log(f"  p50 {rust_rounds[-1]['latency_ms']['p50']:.1f} ms")
+        if int8_graphs and not args.skip_int8:
+            log(f"round {rnd + 1}/{rounds}: single requests, the service with --int8 ({', '.join(int8_graphs)})")
+            with Server(bin_path, str(bundle), ort, args.threads, args.max_batch, args.queue_capacity,
+                        logs / "server-single-int8.log", int8=True) as srv:
+                int8_rounds.append(single_requests(srv, body, args.single_warmup, args.reps, args.timeout))
+            log(f"  p50 {int8_rounds[-1]['latency_ms']['p50']:.1f} ms")
         if args.skip_python:
             continue
         log(f"round {rnd + 1}/{rounds}: single requests, Python reference (pmg.sampler.generate_bundle)")
@@ -711,6 +746,19 @@ def main(argv=None) -> int:
         log(f"  p50 {py_rounds[-1]['latency_ms']['p50']:.1f} ms")
     rust = pool_single(rust_rounds)
     res["single"] = {"rust": rust, "state": machine_state()}
+    if int8_rounds:
+        i8 = pool_single(int8_rounds)
+        res["single"]["int8"] = i8
+        fp = np.asarray(rust_rounds[0]["joints"], dtype=np.float64)
+        q = np.asarray(int8_rounds[0]["joints"], dtype=np.float64)
+        dist = np.linalg.norm(fp - q, axis=-1)  # per frame and joint, metres
+        p50 = [ratio(r["latency_ms"]["p50"], i["latency_ms"]["p50"]) for r, i in zip(rust_rounds, int8_rounds)]
+        ort_r = [ratio(r["ort_ms_per_request"], i["ort_ms_per_request"]) for r, i in zip(rust_rounds, int8_rounds)]
+        res["ratios"]["fp32_over_int8"] = {"p50_client": median(p50), "p50_client_rounds": p50,
+                                           "ort_ms": median(ort_r), "ort_ms_rounds": ort_r}
+        res["int8_motion_difference_m"] = {"max": float(dist.max()), "mean": float(dist.mean())}
+        log(f"int8: p50 {i8['latency_ms']['p50']:.1f} ms, fp32 / int8 {fmt(median(p50), 2)}x; joints differ by "
+            f"max {dist.max():.4f} m, mean {dist.mean():.4f} m")
     log(f"service: p50 {rust['latency_ms']['p50']:.1f} ms (server {rust['server_total_ms']['p50']:.1f} ms), "
         f"ORT share {fmt((rust['ort_share'] or 0) * 100, 0)}-{fmt((rust['ort_share_upper'] or 0) * 100, 0)}%")
     if py_rounds:
