@@ -549,6 +549,24 @@ class CanonicalTransform:
         p = np.asarray(joints, dtype=np.float64) @ rot_y(self.yaw) + self.shift
         return p.astype(np.float32)
 
+    def inverse(self) -> "CanonicalTransform":
+        """The transform whose ``invert`` is this one's ``apply`` (and back)."""
+        s = self.shift @ rot_y(self.yaw).T  # apply(p) = p @ R^T - shift @ R^T
+        return CanonicalTransform(yaw=-self.yaw, shift_x=float(-s[0]), shift_z=float(-s[2]))
+
+
+def output_placement(transform: CanonicalTransform, has_keyframes: bool,
+                     first_frame: np.ndarray) -> CanonicalTransform:
+    """Where a generated motion's canonical joints go (``placement.invert``). With keyframes,
+    back to the user's world (``transform``). With none, the model's frame 0 ([22, 3],
+    canonical) is moved to the XZ origin, facing +Z: DESIGN section 2 says a text-only motion
+    starts there (as the training clips do), and the model's absolute root channels only
+    approximate it. A rigid move: the motion's shape, path length and heights do not change.
+    The service does the same (server/src/motion.rs, Canonical::placement)."""
+    if has_keyframes:
+        return transform
+    return canonical_transform([first_frame]).inverse()
+
 
 def canonical_transform(keyframe_joints: Sequence[np.ndarray]) -> CanonicalTransform:
     """Transform from the first entry (the earliest keyframe; pass them in frame order):

@@ -28,7 +28,8 @@ import numpy as np
 import torch
 from diffusers import UniPCMultistepScheduler
 
-from pmg.motion import DEFAULT_CONTACT_HEIGHT, PMG_DIM, encode_keyframes, mask_given, pmg_to_joints
+from pmg.motion import (DEFAULT_CONTACT_HEIGHT, PMG_DIM, encode_keyframes, mask_given, output_placement,
+                        pmg_to_joints)
 from pmg.partition import stage_of_frames
 from pmg.slots import build_cond
 
@@ -319,7 +320,7 @@ class GenerateResult:
     joints: np.ndarray  # f32 [N, 22, 3] world space
     raw: np.ndarray  # f32 [N, 267] de-normalized canonical features
     sample: SampleResult
-    transform: object  # pmg.motion.CanonicalTransform
+    transform: object  # pmg.motion.CanonicalTransform: joints = transform.invert(canonical joints)
 
     @property
     def features(self) -> np.ndarray:
@@ -353,7 +354,8 @@ def generate_with(
 ) -> GenerateResult:
     """Keyframes ``[(frame, joints [22, 3]), ...]`` (or dicts with "frame"/"joints") in the
     user's world -> world joints [N, 22, 3]: encode_keyframes, the loop, de-normalize,
-    pmg_to_joints, the inverse canonical transform."""
+    pmg_to_joints, then the output placement (pmg.motion.output_placement: the inverse
+    canonical transform, or with no keyframes frame 0 at the origin facing +Z)."""
     if mean is None or std is None:
         raise ValueError("generate needs the 267-dim mean and std")
     mean = np.asarray(mean, np.float32).reshape(-1)
@@ -365,8 +367,10 @@ def generate_with(
     transform, frames, values = encode_keyframes(kfs, mean, std, contact_height)
     res = sample_with(runner, text, n_frames, frames, values, stages, steps, guidance, noise, generator)
     raw = (res.features * std + mean).astype(np.float32)
-    joints = transform.invert(pmg_to_joints(raw)).astype(np.float32)
-    return GenerateResult(joints=joints, raw=raw, sample=res, transform=transform)
+    canon = pmg_to_joints(raw)
+    placement = output_placement(transform, bool(kfs), canon[0])
+    joints = placement.invert(canon).astype(np.float32)
+    return GenerateResult(joints=joints, raw=raw, sample=res, transform=placement)
 
 
 def generate(model: torch.nn.Module, text_encoder: torch.nn.Module, *args, **kwargs) -> GenerateResult:

@@ -125,14 +125,41 @@ impl Canonical {
     pub fn from_keyframes(keyframes: &[Keyframe]) -> Canonical {
         match keyframes.iter().min_by_key(|k| k.frame) {
             None => Canonical::IDENTITY,
-            Some(k) => {
-                let p = pose_f64(&k.joints);
-                Canonical {
-                    yaw: facing_yaw(&p),
-                    shift_x: p[0][0],
-                    shift_z: p[0][2],
-                }
-            }
+            Some(k) => Canonical::from_pose(&pose_f64(&k.joints)),
+        }
+    }
+
+    /// The transform that puts `p`'s root at the XZ origin, facing +Z.
+    pub fn from_pose(p: &[[f64; 3]; JOINTS]) -> Canonical {
+        Canonical {
+            yaw: facing_yaw(p),
+            shift_x: p[0][0],
+            shift_z: p[0][2],
+        }
+    }
+
+    /// The transform whose `to_world` is this one's `to_canonical` (and back).
+    pub fn inverse(&self) -> Canonical {
+        // to_canonical(p) = p @ R_y(-yaw) - shift @ R_y(-yaw)
+        let s = rot_y([self.shift_x, 0.0, self.shift_z], -self.yaw);
+        Canonical {
+            yaw: -self.yaw,
+            shift_x: -s[0],
+            shift_z: -s[2],
+        }
+    }
+
+    /// Where a generated motion's canonical joints go in the output. With keyframes,
+    /// back to the user's world (`self`). With none, `self` is the identity and the
+    /// model's frame 0 is moved to the XZ origin, facing +Z: DESIGN section 2 says a
+    /// text-only motion starts there (as the training clips do), and the model's
+    /// absolute root channels only approximate it. A rigid move: the motion's shape,
+    /// path length and heights do not change.
+    pub fn placement(&self, has_keyframes: bool, first_frame: &[[f64; 3]; JOINTS]) -> Canonical {
+        if has_keyframes {
+            *self
+        } else {
+            Canonical::from_pose(first_frame).inverse()
         }
     }
 
@@ -311,10 +338,19 @@ pub fn world_pose_from_raw(f: &[f32], canonical: &Canonical) -> Pose {
 
 /// World-space pose of one normalized frame.
 pub fn world_pose_from_normalized(f: &[f32], norm: &Normalizer, canonical: &Canonical) -> Pose {
+    world_pose_from_raw(&denormalized(f, norm), canonical)
+}
+
+/// Canonical-space joints of one normalized frame.
+pub fn joints_from_normalized(f: &[f32], norm: &Normalizer) -> [[f64; 3]; JOINTS] {
+    joints_from_raw(&denormalized(f, norm))
+}
+
+fn denormalized(f: &[f32], norm: &Normalizer) -> [f32; FEATURE_DIM] {
     let mut raw = [0.0f32; FEATURE_DIM];
     raw.copy_from_slice(&f[..FEATURE_DIM]);
     norm.denormalize(&mut raw);
-    world_pose_from_raw(&raw, canonical)
+    raw
 }
 
 /// Largest joint distance (metres) between two poses.
@@ -429,6 +465,45 @@ mod tests {
         assert!(enc.given[..5 * FEATURE_DIM].iter().all(|v| *v == 0.0));
         // contacts: L ankle 0.08 < 0.12, L toe 0.02 < 0.05, R ankle 0.3, R toe 0.2
         assert_eq!(&f5[263..267], &[1.0, 1.0, 0.0, 0.0]);
+    }
+
+    #[test]
+    fn inverse_swaps_the_two_directions() {
+        let c = Canonical {
+            yaw: 0.7,
+            shift_x: -1.5,
+            shift_z: 2.25,
+        };
+        let inv = c.inverse();
+        for p in [[0.3, 1.2, -0.7], [4.0, 0.0, 1.0], [-2.0, 0.5, -3.0]] {
+            let (a, b) = (c.to_canonical(p), inv.to_world(p));
+            let (x, y) = (c.to_world(p), inv.to_canonical(p));
+            for i in 0..3 {
+                assert!((a[i] - b[i]).abs() < 1e-12, "{a:?} vs {b:?}");
+                assert!((x[i] - y[i]).abs() < 1e-12, "{x:?} vs {y:?}");
+            }
+        }
+    }
+
+    #[test]
+    fn text_only_placement_puts_frame_0_at_the_origin_facing_z() {
+        let first = pose_f64(&test_pose(-2.3, [1.7, 0.0, 2.04]));
+        let place = Canonical::IDENTITY.placement(false, &first);
+        let moved: [[f64; 3]; JOINTS] = std::array::from_fn(|j| place.to_world(first[j]));
+        assert!(
+            moved[0][0].abs() < 1e-12 && moved[0][2].abs() < 1e-12,
+            "root {:?}",
+            moved[0]
+        );
+        assert!((moved[0][1] - first[0][1]).abs() < 1e-12, "height kept");
+        assert!(facing_yaw(&moved).abs() < 1e-9, "faces +Z");
+        // with keyframes, the keyframes' transform is kept as it is
+        let c = Canonical {
+            yaw: 0.3,
+            shift_x: 1.0,
+            shift_z: -1.0,
+        };
+        assert_eq!(c.placement(true, &first), c);
     }
 
     #[test]

@@ -15,6 +15,28 @@ fn count(v: &Value) -> usize {
     v.as_array().map_or(usize::MAX, Vec::len)
 }
 
+/// With no keyframes the motion starts at the origin facing +Z (DESIGN section 2),
+/// for every sample, whatever the (random-weight) model put in its root channels.
+#[tokio::test(flavor = "multi_thread")]
+async fn text_only_motion_starts_at_the_origin_facing_z() {
+    let addrs = server();
+    let body = json!({"text": "a person walks forward", "frames": 40, "seed": 9, "samples": 2});
+    let (status, _, body) = generate(addrs, &body).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    for sample in body["samples"].as_array().unwrap() {
+        let first: [[f64; 3]; 22] = std::array::from_fn(|j| {
+            std::array::from_fn(|c| sample["joints"][0][j][c].as_f64().unwrap())
+        });
+        assert!(
+            first[0][0].abs() < 1e-5 && first[0][2].abs() < 1e-5,
+            "frame 0 root {:?}",
+            first[0]
+        );
+        let yaw = pmg_server::motion::facing_yaw(&first);
+        assert!(yaw.abs() < 1e-4, "frame 0 faces +Z: yaw {yaw}");
+    }
+}
+
 #[tokio::test(flavor = "multi_thread")]
 async fn generate_answers_the_documented_shape() {
     let addrs = server();

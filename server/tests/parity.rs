@@ -324,12 +324,15 @@ fn golden_joints_are_the_features_decoded() {
             &bundle.normalizer,
             &bundle.manifest.keyframe.contact_height,
         );
-        let got: Vec<f32> = feats
-            .as_slice()
-            .unwrap()
+        let frames = feats.as_slice().unwrap();
+        // contract section 1: the keyframes' transform back to the world, or with no
+        // keyframes frame 0 placed at the origin facing +Z
+        let first = motion::joints_from_normalized(&frames[..FEATURE_DIM], &bundle.normalizer);
+        let place = enc.canonical.placement(!c.keyframes.is_empty(), &first);
+        let got: Vec<f32> = frames
             .chunks_exact(FEATURE_DIM)
             .flat_map(|fr| {
-                motion::world_pose_from_normalized(fr, &bundle.normalizer, &enc.canonical)
+                motion::world_pose_from_normalized(fr, &bundle.normalizer, &place)
                     .into_iter()
                     .flatten()
             })

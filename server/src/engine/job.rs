@@ -23,7 +23,7 @@ use crate::job::{
     Timings,
 };
 use crate::metrics::METRICS;
-use crate::motion::{self, EncodedKeyframes, FEATURE_DIM};
+use crate::motion::{self, Canonical, EncodedKeyframes, FEATURE_DIM};
 use crate::noise::{self, NoiseSource, SampleNoise};
 use crate::partition::Partition;
 use crate::unipc;
@@ -131,6 +131,9 @@ struct SampleState {
     /// Frame-aware semantics of this stage `[L * d]`, cond and uncond branch.
     sem_c: Vec<f32>,
     sem_u: Vec<f32>,
+    /// Canonical -> output joints ([`Canonical::placement`]): the keyframes' transform,
+    /// or, with no keyframes, set once frame 0 is generated.
+    placement: Canonical,
 }
 
 pub(crate) struct Job {
@@ -264,6 +267,7 @@ impl Job {
                 cond: Vec::new(),
                 sem_c: Vec::new(),
                 sem_u: Vec::new(),
+                placement: enc.canonical,
             })
             .collect();
         let trace = trace.then(|| Trace {
@@ -570,13 +574,24 @@ impl Job {
             if let Some(t) = &mut self.trace {
                 t.stage_x0[si].push(s.x.clone());
             }
+            if frames.contains(&0) {
+                // Before any joints go out: with no keyframes frame 0 is in the only stage.
+                let first = motion::joints_from_normalized(
+                    &s.final_x[..FEATURE_DIM],
+                    &self.bundle.normalizer,
+                );
+                s.placement = self
+                    .enc
+                    .canonical
+                    .placement(!self.req.keyframes.is_empty(), &first);
+            }
             let joints: Vec<Pose> = frames
                 .iter()
                 .map(|&f| {
                     motion::world_pose_from_normalized(
                         &s.final_x[f * FEATURE_DIM..(f + 1) * FEATURE_DIM],
                         &self.bundle.normalizer,
-                        &self.enc.canonical,
+                        &s.placement,
                     )
                 })
                 .collect();
@@ -619,7 +634,7 @@ impl Job {
             norm.denormalize(&mut raw);
             let joints: Vec<Pose> = raw
                 .chunks_exact(FEATURE_DIM)
-                .map(|f| motion::world_pose_from_raw(f, &self.enc.canonical))
+                .map(|f| motion::world_pose_from_raw(f, &s.placement))
                 .collect();
             let keyframes = self
                 .req
