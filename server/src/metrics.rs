@@ -16,7 +16,7 @@ pub struct Metrics {
     pub request_seconds: HistogramVec,
     pub queue_seconds: Histogram,
     pub text_encode_seconds: Histogram,
-    /// One FSD (keyframe encoder) call, run at the start of each stage.
+    /// One FSD (frame-aware semantics decoder) call, run at the start of each stage.
     pub fsd_seconds: Histogram,
     /// labels: stage (1-based)
     pub stage_seconds: HistogramVec,
@@ -79,7 +79,7 @@ impl Metrics {
         let fsd_seconds = Histogram::with_opts(
             HistogramOpts::new(
                 "pmg_fsd_duration_seconds",
-                "FSD (given-frame encoder) call duration, one per stage start (one batch)",
+                "FSD (frame-aware semantics decoder) call duration, one per stage start (one batch)",
             )
             .buckets(seconds_buckets()),
         )
