@@ -574,16 +574,14 @@ impl Job {
             if let Some(t) = &mut self.trace {
                 t.stage_x0[si].push(s.x.clone());
             }
-            if frames.contains(&0) {
+            let has_keyframes = !self.req.keyframes.is_empty();
+            if !has_keyframes && frames.contains(&0) {
                 // Before any joints go out: with no keyframes frame 0 is in the only stage.
                 let first = motion::joints_from_normalized(
                     &s.final_x[..FEATURE_DIM],
                     &self.bundle.normalizer,
                 );
-                s.placement = self
-                    .enc
-                    .canonical
-                    .placement(!self.req.keyframes.is_empty(), &first);
+                s.placement = self.enc.canonical.placement(has_keyframes, &first);
             }
             let joints: Vec<Pose> = frames
                 .iter()
