@@ -3,15 +3,15 @@
 from __future__ import annotations
 
 import gzip
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pmg import bvh
 from pmg.bvh import BvhError
+from shared_folder import SHARED
 
-BANDAI = Path("/work/shared/data/bandai-namco-motion/dataset")
+BANDAI = SHARED / "data" / "bandai-namco-motion" / "dataset"
 WALK = BANDAI / "Bandai-Namco-Research-Motiondataset-2/data/dataset-2_walk_normal_001.bvh.gz"
 
 # Root with 6 channels (Z X Y rotation order), a child with X Y Z order, a grandchild

@@ -11,8 +11,9 @@ import pytest
 
 from pmg import captions as cap
 from pmg import importer
+from shared_folder import SHARED
 
-BANDAI = Path("/work/shared/data/bandai-namco-motion/dataset")
+BANDAI = SHARED / "data" / "bandai-namco-motion" / "dataset"
 DOCS = Path(__file__).resolve().parents[2] / "docs" / "data.md"
 
 

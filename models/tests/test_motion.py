@@ -1,19 +1,17 @@
 """pmg.motion: HumanML3D features, the 267 layout, keyframe encoding.
 
 The golden tests use clip 012314 of HumanML3D (features and joints), read from the
-project's shared folder (the repository's sibling ``../shared``); they skip when it is
-absent.
+project's shared folder (shared_folder.py says where); they skip when it is absent.
 """
 
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from pmg import motion as M
+from shared_folder import SHARED
 
-REPO = Path(__file__).resolve().parents[2]
-GOLDEN = REPO.parent / "shared" / "data" / "humanml3d" / "HumanML3D"
+GOLDEN = SHARED / "data" / "humanml3d" / "HumanML3D"
 GOLDEN_FEATS = GOLDEN / "new_joint_vecs" / "012314.npy"
 GOLDEN_JOINTS = GOLDEN / "new_joints" / "012314.npy"
 
