@@ -454,6 +454,8 @@ def write_golden(model: PMGModel, enc: TextEncoder, mean, std, contact_height, o
                  for k in range(1, int(stage.max()) + 1)]
         r = generate(model, enc, c["text"], n, kfs, mean, std, contact_height, stages=c["stages"],
                      steps=steps, guidance=guidance, noise=noise)
+        unlocked = generate(model, enc, c["text"], n, kfs, mean, std, contact_height, stages=c["stages"],
+                            steps=steps, guidance=guidance, noise=noise, foot_lock=False)
         s = r.sample
         files = {
             "input_ids": _save(gdir / f"{name}.input_ids.npy", s.input_ids, np.int64),
@@ -465,6 +467,10 @@ def write_golden(model: PMGModel, enc: TextEncoder, mean, std, contact_height, o
             "stage_x0": [_save(gdir / f"{name}.stage.{k}.npy", z, np.float32) for k, z in enumerate(s.stage_x0, 1)],
             "features": _save(gdir / f"{name}.features.npy", s.features, np.float32),
             "joints": _save(gdir / f"{name}.joints.npy", r.joints, np.float32),
+            "rotations": _save(gdir / f"{name}.rotations.npy", r.rotations, np.float32),
+            "joints_unlocked": _save(gdir / f"{name}.joints_unlocked.npy", unlocked.joints, np.float32),
+            "stage_joints": [_save(gdir / f"{name}.stage_joints.{k}.npy", z, np.float32)
+                             for k, z in enumerate(r.stage_joints, 1)],
         }
         entries.append({
             "name": name, "text": c["text"], "frames": n, "stages": c["stages"], "steps": steps,

@@ -42,6 +42,9 @@ class ModelConfig:
     max_position: int = 256  # frames 0..max_position-1 (sinusoidal rows 1..max_position)
     fusion_reduction: int = 4  # fusion hidden width = d_model / fusion_reduction
     time_dim: int = 256  # sinusoidal width of the timestep before its MLP
+    # Predict the given dims (yaw, root, ric, contacts) as a residual over the linear
+    # interpolation of the obtained frames (see interpolate_cond); off = the paper's model.
+    residual_lerp: bool = False
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
@@ -97,6 +100,29 @@ class Attention(nn.Module):
         attn = F.dropout(torch.softmax(scores, dim=-1), self.dropout, self.training)
         y = (attn @ v).transpose(1, 2).reshape(B, Lq, d)
         return self.o(y)
+
+
+def interpolate_cond(cond, cond_pos, cond_kind, x_pos):
+    """[B, G, D]: at each target position, the linear interpolation of the obtained frames
+    (cond kinds 1 and 2) on either side of it, in normalized space; the nearer one held
+    beyond the first and last; 0 where there is none (text only). The base of
+    ``residual_lerp``: the model then starts from interpolation, not from nothing."""
+    real = ((cond_kind == 1) | (cond_kind == 2))[:, None, :]  # [B, 1, C]
+    pc = cond_pos[:, None, :]  # [B, 1, C]
+    pt = x_pos[:, :, None]  # [B, G, 1]
+    big = torch.iinfo(torch.int64).max // 4
+    left_ok, right_ok = real & (pc <= pt), real & (pc >= pt)
+    left = torch.where(left_ok, pc, torch.full_like(pc, -big)).max(dim=-1)  # nearest before
+    right = torch.where(right_ok, pc, torch.full_like(pc, big)).min(dim=-1)  # nearest after
+    has_l, has_r = left_ok.any(dim=-1), right_ok.any(dim=-1)  # [B, G]
+    D = cond.shape[-1]
+    vl = torch.gather(cond, 1, left.indices[..., None].expand(-1, -1, D))
+    vr = torch.gather(cond, 1, right.indices[..., None].expand(-1, -1, D))
+    span = (right.values - left.values).clamp(min=1).to(cond.dtype)
+    a = ((x_pos - left.values).to(cond.dtype) / span).clamp(0.0, 1.0)
+    a = torch.where(has_l & has_r, a, torch.where(has_r, torch.ones_like(a), torch.zeros_like(a)))
+    base = vl + a[..., None] * (vr - vl)
+    return torch.where((has_l | has_r)[..., None], base, torch.zeros_like(base))
 
 
 class FeedForward(nn.Module):
@@ -168,6 +194,10 @@ class PMGModel(nn.Module):
         self.fsd = nn.ModuleList(FSDBlock(c) for _ in range(c.fsd_layers))
         self.tgb = nn.ModuleList(TGBlock(c) for _ in range(c.tgb_layers))
         self.out_proj = nn.Linear(d, D)
+        if c.residual_lerp:
+            from pmg.motion import given_mask  # numpy; a constant of the graph
+
+            self.register_buffer("given_dims", torch.as_tensor(given_mask(), dtype=torch.float32), persistent=False)
 
     # -- embeddings ---------------------------------------------------------------
     def embed_cond(self, cond, cond_pos, cond_kind):
@@ -208,6 +238,8 @@ class PMGModel(nn.Module):
         for blk in self.tgb:
             hx = blk(hx, hx_valid, g, g_valid, semantics, text_valid)
         out = self.out_proj(hx[:, 1:])
+        if self.config.residual_lerp:
+            out = out + interpolate_cond(cond, cond_pos, cond_kind, x_pos) * self.given_dims.to(out.dtype)
         return torch.where(x_valid[:, :, None], out, torch.zeros_like(out))
 
     def forward(self, x, x_pos, x_valid, t, cond, cond_pos, cond_kind, text, text_valid):

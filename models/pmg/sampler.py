@@ -28,8 +28,8 @@ import numpy as np
 import torch
 from diffusers import UniPCMultistepScheduler
 
-from pmg.motion import (DEFAULT_CONTACT_HEIGHT, PMG_DIM, encode_keyframes, mask_given, output_placement,
-                        pmg_to_joints)
+from pmg.motion import DEFAULT_CONTACT_HEIGHT, PMG_DIM, encode_keyframes, mask_given
+from pmg.output import output
 from pmg.partition import stage_of_frames
 from pmg.slots import build_cond
 
@@ -321,6 +321,8 @@ class GenerateResult:
     raw: np.ndarray  # f32 [N, 267] de-normalized canonical features
     sample: SampleResult
     transform: object  # pmg.motion.CanonicalTransform: joints = transform.invert(canonical joints)
+    rotations: np.ndarray | None = None  # f32 [N, 22, 4] local quaternions (pmg.skeleton)
+    stage_joints: list = field(default_factory=list)  # per stage f32 [G_k, 22, 3]: its event's joints
 
     @property
     def features(self) -> np.ndarray:
@@ -351,11 +353,13 @@ def generate_with(
     guidance: float = 3.0,
     noise: Sequence[np.ndarray] | None = None,
     generator: torch.Generator | None = None,
+    foot_lock: bool = True,
 ) -> GenerateResult:
     """Keyframes ``[(frame, joints [22, 3]), ...]`` (or dicts with "frame"/"joints") in the
-    user's world -> world joints [N, 22, 3]: encode_keyframes, the loop, de-normalize,
-    pmg_to_joints, then the output placement (pmg.motion.output_placement: the inverse
-    canonical transform, or with no keyframes frame 0 at the origin facing +Z)."""
+    user's world -> world joints [N, 22, 3]: encode_keyframes, the loop, de-normalize, then
+    the output stages of pmg.output (root decoded from the velocity channels and anchored
+    to the keyframes, a rigid skeleton, feet locked unless ``foot_lock`` is false, the
+    placement in the user's world)."""
     if mean is None or std is None:
         raise ValueError("generate needs the 267-dim mean and std")
     mean = np.asarray(mean, np.float32).reshape(-1)
@@ -367,10 +371,16 @@ def generate_with(
     transform, frames, values = encode_keyframes(kfs, mean, std, contact_height)
     res = sample_with(runner, text, n_frames, frames, values, stages, steps, guidance, noise, generator)
     raw = (res.features * std + mean).astype(np.float32)
-    canon = pmg_to_joints(raw)
-    placement = output_placement(transform, bool(kfs), canon[0])
-    joints = placement.invert(canon).astype(np.float32)
-    return GenerateResult(joints=joints, raw=raw, sample=res, transform=placement)
+    given = res.stage_of_frame == 0
+    out = output(raw, given, transform, foot_lock=foot_lock)
+    # what each stage event carries: the same output stages on the frames obtained so far
+    stage_joints = [
+        output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
+               placement=out.placement).joints[res.stage_of_frame == k]
+        for k in range(1, res.n_stages + 1)
+    ]
+    return GenerateResult(joints=out.joints, raw=raw, sample=res, transform=out.placement, rotations=out.rotations,
+                          stage_joints=stage_joints)
 
 
 def generate(model: torch.nn.Module, text_encoder: torch.nn.Module, *args, **kwargs) -> GenerateResult:

@@ -8,7 +8,8 @@ import pytest
 import torch
 
 from pmg.model import ModelConfig, PMGModel
-from pmg.motion import PMG_DIM, CanonicalTransform, facing_yaw, mask_given, pmg_to_joints
+from pmg.motion import PMG_DIM, CanonicalTransform, facing_yaw, mask_given
+from pmg.output import canonical_joints
 from pmg.partition import stage_of_frames
 from pmg.sampler import (
     SCHEDULER_CONFIG,
@@ -193,20 +194,21 @@ def test_generate_puts_keyframes_back_in_world_space(model, enc):
         assert np.abs(out.joints[f] - j).max() < 1e-4
     assert abs(out.transform.shift_x - world[5, 0, 0]) < 1e-6  # the earliest keyframe defines it
     # no keyframes: one stage, and the motion is placed with frame 0's root at the XZ
-    # origin facing +Z (DESIGN section 2), by a rigid move of what the model made
+    # origin facing +Z (DESIGN section 2), by a rigid move of the output stages' joints
     out0 = generate(model, enc, "a person walks forward", 20, [], mean, std, steps=2,
                     generator=torch.Generator().manual_seed(1))
     assert out0.sample.n_stages == 1
     first = out0.joints[0].astype(np.float64)
     assert abs(first[0, 0]) < 1e-5 and abs(first[0, 2]) < 1e-5
     assert abs(facing_yaw(first)) < 1e-5
-    canon = pmg_to_joints(out0.raw)
-    assert abs(first[0, 0] - canon[0, 0, 0]) + abs(first[0, 2] - canon[0, 0, 2]) > 1e-3, \
-        "the untrained model's frame 0 is not at the origin: the placement moved it"
+    canon = canonical_joints(out0.raw, np.zeros(20, bool))
     np.testing.assert_allclose(out0.joints[..., 1], canon[..., 1], atol=1e-5)  # heights kept
     np.testing.assert_allclose(np.linalg.norm(out0.joints - out0.joints[:, :1], axis=-1),
                                np.linalg.norm(canon - canon[:, :1], axis=-1), atol=1e-5)  # rigid
     np.testing.assert_allclose(out0.transform.invert(canon), out0.joints, atol=1e-6)
+    # the last stage's event carries the final joints of its frames
+    last = out.sample.stage_of_frame == out.sample.n_stages
+    np.testing.assert_allclose(out.stage_joints[-1], out.joints[last], atol=1e-6)
 
 
 def test_canonical_transform_inverse_swaps_directions():

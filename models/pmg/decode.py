@@ -1,0 +1,183 @@
+"""Output decoding: where each generated frame's root is, from the HumanML3D velocity
+channels, anchored to the given frames.
+
+The model's absolute root channels (267 dims 0:4: yaw, root x, y, z) exist so that given
+frames can say where they are; they are the worst-learned part of the output and jitter
+from frame to frame. The paper discards them at test time (section IV-A) and so do we:
+
+- yaw and root XZ are integrated from the root angular velocity (dim 4) and the root
+  linear velocity in the facing frame (dims 5:7), as HumanML3D integrates them
+  (``phi[t+1] = phi[t] + 2 w[t]``, ``root[t+1] = root[t] + (vx[t], 0, vz[t]) @ R_y(phi[t+1])``);
+- between two consecutive given frames a < b the path is integrated forward from a and
+  its remaining mismatch at b is spread linearly over a..b: first the yaw (the shortest
+  way round), then, with the corrected yaw, the XZ position. The motion leaves a and
+  arrives at b exactly. Before the first given frame the path is integrated backwards
+  from it, after the last forwards;
+- root height comes from the HumanML3D root-height channel (dim 7), shifted by the
+  mismatch at the given frames (a given frame's own height against its neighbour's
+  channel): linearly between two of them, fading out over
+  ``HEIGHT_FADE`` frames beyond the first and last;
+- with no given frame, frame 0 is at the XZ origin with yaw 0 (the training clips'
+  start).
+
+A given frame's velocity and height dims are not part of what it carries (they are the
+mean after de-normalization), so a given frame uses those of its nearest generated
+neighbour (the next frame first).
+
+``known`` restricts decoding to the frames obtained so far (a stage event): each maximal
+run of known frames is decoded on its own; with keyframes every run holds one (a frame
+of stage k is nearer a given frame than any frame of a later stage).
+
+The Rust service does the same (server/src/decode.rs); docs/contract.md section 7.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
+
+ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
+ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
+ROOT_HEIGHT = 7
+HEIGHT_FADE = 10  # frames over which a given frame's height mismatch fades out beyond it
+
+
+def _wrap(a: float) -> float:
+    """a wrapped into [-pi, pi)."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def runs(mask: np.ndarray) -> list[tuple[int, int]]:
+    """Maximal runs [start, end) of True in a bool vector."""
+    out, start = [], None
+    for i, m in enumerate(mask.tolist() + [False]):
+        if m and start is None:
+            start = i
+        elif not m and start is not None:
+            out.append((start, i))
+            start = None
+    return out
+
+
+def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(yaw rate w [N], XZ velocity v [N, 2], height h [N]): the HumanML3D root channels,
+    a given frame taking those of its nearest generated neighbour inside [lo, hi) (next
+    first); with none, w = v = 0 and its own root height."""
+    w = raw[:, ROOT_ROT_VEL].copy()
+    v = raw[:, ROOT_LIN_VEL].copy()
+    h = raw[:, ROOT_HEIGHT].copy()
+    for t in range(lo, hi):
+        if not given[t]:
+            continue
+        src = next((s for s in (t + 1, t - 1) if lo <= s < hi and not given[s]), None)
+        if src is None:
+            w[t], v[t], h[t] = 0.0, 0.0, raw[t, 2]
+        else:
+            w[t], v[t], h[t] = raw[src, ROOT_ROT_VEL], raw[src, ROOT_LIN_VEL], raw[src, ROOT_HEIGHT]
+    return w, v, h
+
+
+def _step(v: np.ndarray, phi: float) -> np.ndarray:
+    """(vx, 0, vz) @ R_y(phi), XZ only."""
+    c, s = math.cos(phi), math.sin(phi)
+    # row vector (x, 0, z) @ [[c,0,s],[0,1,0],[-s,0,c]] = (x c - z s, 0, x s + z c)
+    return np.array([v[0] * c - v[1] * s, v[0] * s + v[1] * c])
+
+
+def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(phi [N], root [N, 3], height_shift [N]) of raw (de-normalized) canonical features
+    [N, 267]. ``given`` bool [N]: the given frames (their dims 0:4 are exact); ``known``
+    bool [N]: the frames to decode (default all). ``root[:, 1]`` is the decoded root height
+    (the model's height plus ``height_shift``); rows outside ``known`` are 0."""
+    raw = np.asarray(raw, dtype=np.float64)
+    n = raw.shape[0]
+    if raw.ndim != 2 or raw.shape[1] != PMG_DIM:
+        raise ValueError(f"expected raw features [N, {PMG_DIM}], got shape {raw.shape}")
+    given = np.asarray(given, dtype=bool).reshape(n)
+    known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
+    if np.any(given & ~known):
+        raise ValueError("every given frame must be known")
+    phi = np.zeros(n)
+    xz = np.zeros((n, 2))
+    shift = np.zeros(n)
+    height = np.zeros(n)
+    for lo, hi in runs(known):
+        w, v, h = _root_channels(raw, given, lo, hi)
+        anchors = [t for t in range(lo, hi) if given[t]]
+        if not anchors:  # text only: start at the origin, yaw 0
+            phi[lo], xz[lo] = 0.0, 0.0
+            for t in range(lo + 1, hi):
+                phi[t] = phi[t - 1] + 2.0 * w[t - 1]
+                xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
+            height[lo:hi] = h[lo:hi]
+            continue
+        a0 = anchors[0]
+        phi[a0], xz[a0] = raw[a0, 0], raw[a0, [1, 3]]
+        for t in range(a0 - 1, lo - 1, -1):  # backwards from the first given frame
+            phi[t] = phi[t + 1] - 2.0 * w[t]
+            xz[t] = xz[t + 1] - _step(v[t], phi[t + 1])
+        for a, b in zip(anchors[:-1], anchors[1:]):
+            # yaw: integrate, then spread the mismatch (shortest way round) over a..b
+            for t in range(a + 1, b + 1):
+                phi[t] = phi[t - 1] + 2.0 * w[t - 1]
+            e = _wrap(raw[b, 0] - phi[b])
+            span = b - a
+            for t in range(a + 1, b + 1):
+                phi[t] += e * (t - a) / span
+            # position, with the corrected yaw
+            for t in range(a + 1, b + 1):
+                xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
+            err = raw[b, [1, 3]] - xz[b]
+            for t in range(a + 1, b + 1):
+                xz[t] += err * ((t - a) / span)
+        last = anchors[-1]
+        for t in range(last + 1, hi):  # forwards from the last given frame
+            phi[t] = phi[t - 1] + 2.0 * w[t - 1]
+            xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
+        # height: the model's channel, shifted to meet the given frames
+        d = {a: float(raw[a, 2] - h[a]) for a in anchors}
+        for t in range(lo, hi):
+            if t <= a0:
+                shift[t] = d[a0] * max(0.0, 1.0 - (a0 - t) / HEIGHT_FADE)
+            elif t >= last:
+                shift[t] = d[last] * max(0.0, 1.0 - (t - last) / HEIGHT_FADE)
+        for a, b in zip(anchors[:-1], anchors[1:]):
+            for t in range(a + 1, b):
+                shift[t] = d[a] + (d[b] - d[a]) * (t - a) / (b - a)
+        height[lo:hi] = h[lo:hi]
+    root = np.zeros((n, 3))
+    root[:, 0], root[:, 2] = xz[:, 0], xz[:, 1]
+    root[:, 1] = np.where(known, height + shift, 0.0)
+    phi = np.where(known, phi, 0.0)
+    root[~known] = 0.0
+    return phi, root, np.where(known, shift, 0.0)
+
+
+def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None) -> np.ndarray:
+    """Canonical joints [N, 22, 3] (float64) of raw features [N, 267]: every joint from
+    ric (dims 8:71) rotated by the decoded yaw plus the decoded root XZ, its height raised
+    by the decoded height shift; joint 0 = the decoded root. Given frames are returned
+    exactly as they were given (their own yaw, root and ric). Rows outside ``known``
+    are 0."""
+    raw = np.asarray(raw, dtype=np.float64)
+    n = raw.shape[0]
+    given = np.asarray(given, dtype=bool).reshape(n)
+    known_m = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
+    phi, root, shift = decode_root(raw, given, known_m)
+    # given frames: their own channels, exactly as the keyframe encoder made them
+    phi = np.where(given, raw[:, 0], phi)
+    root = np.where(given[:, None], raw[:, 1:4], root)
+    shift = np.where(given, 0.0, shift)
+    ric = raw[:, PMG_RIC].reshape(n, NUM_JOINTS - 1, 3)
+    body = np.einsum("tji,tik->tjk", ric, rot_y(phi))
+    body[..., 0] += root[:, None, 0]
+    body[..., 2] += root[:, None, 2]
+    body[..., 1] += shift[:, None]
+    out = np.concatenate([root[:, None], body], axis=1)
+    out[~known_m] = 0.0
+    return out

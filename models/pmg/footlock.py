@@ -1,0 +1,106 @@
+"""Foot locking: a foot the model says is in contact stays where it was planted.
+
+The model's foot-contact channels (267 dims 263:267: left ankle, left foot, right ankle,
+right foot, 1 = contact) mark when a joint is on the floor; the positions it outputs
+still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
+
+1. contact spans: maximal runs of frames whose channel is > 0.5;
+2. each span pins the joint's XZ at one point: the position at the span's given frame
+   when it holds one (so a keyframe is never moved), else the joint's mean XZ over the
+   span. Heights are left as they are;
+3. a weight w per frame: 1 inside a span, falling linearly to 0 over ``BLEND`` frames
+   on either side (the nearest span's pin), 0 at every given frame;
+4. the joint's displacement is ``w * (pin - p)`` in XZ. An ankle that is not pinned
+   follows its pinned ball of the foot and the other way round, so that the foot moves as
+   one: ``ankle target = ankle + d_ankle + (1 - w_ankle) d_foot`` and likewise;
+5. two-bone IK puts the ankle on its target with the hip fixed, thigh and shin lengths
+   kept and the knee in the plane of hip, target and the old knee (the knee keeps
+   pointing where it pointed); the foot bone then points at its target with its length
+   kept. A target out of the leg's reach is brought within it (the ankle gets as close as
+   the leg allows).
+
+Bones stay rigid and frames with w = 0 for both joints of a foot are not touched. The
+Rust service does the same (server/src/footlock.rs).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .decode import runs
+
+BLEND = 3  # frames over which a lock blends in before a span and out after it
+CONTACT_ON = 0.5
+# (hip, knee, ankle, foot, contact column of ankle, contact column of foot), per leg
+LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
+REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
+
+
+def lock_targets(p: np.ndarray, contact: np.ndarray, given: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(weight [N], XZ displacement [N, 2]) for one joint's track p [N, 3] and its contact
+    channel [N] (steps 1-4 before the ankle/foot coupling)."""
+    n = len(p)
+    w = np.zeros(n)
+    pin = np.zeros((n, 2))
+    dist = np.full(n, np.inf)  # distance (frames) to the span that set w
+    for lo, hi in runs(contact > CONTACT_ON):
+        g = [t for t in range(lo, hi) if given[t]]
+        target = p[g[0], [0, 2]] if g else p[lo:hi][:, [0, 2]].mean(axis=0)
+        for t in range(max(0, lo - BLEND), min(n, hi + BLEND)):
+            d = 0 if lo <= t < hi else (lo - t if t < lo else t - hi + 1)
+            if d < dist[t]:
+                dist[t] = d
+                w[t] = 1.0 - d / (BLEND + 1)
+                pin[t] = target
+    w[given] = 0.0
+    disp = w[:, None] * (pin - p[:, [0, 2]])
+    disp[w == 0] = 0.0
+    return w, disp
+
+
+def two_bone_ik(hip: np.ndarray, knee: np.ndarray, target: np.ndarray, l1: float, l2: float
+                ) -> tuple[np.ndarray, np.ndarray]:
+    """(knee, ankle) [3] with |knee - hip| = l1, |ankle - knee| = l2, the ankle at
+    ``target`` (or as near as the leg reaches) and the knee in the plane of hip, target
+    and the old knee."""
+    v = target - hip
+    d = float(np.linalg.norm(v))
+    lo, hi = abs(l1 - l2) * (1.0 + 1e-6) + 1e-9, (l1 + l2) * REACH
+    if d < 1e-9:
+        return knee.copy(), target.copy()
+    u = v / d
+    d = min(max(d, lo), hi)
+    kp = (knee - hip) - np.dot(knee - hip, u) * u  # the old knee, off the hip-target line
+    nk = float(np.linalg.norm(kp))
+    if nk < 1e-9:  # knee on the line: bend towards the body's forward (+Z) by default
+        ref = np.array([0.0, 0.0, 1.0]) if abs(u[2]) < 0.9 else np.array([1.0, 0.0, 0.0])
+        kp = ref - np.dot(ref, u) * u
+        nk = float(np.linalg.norm(kp))
+    kp /= nk
+    a = (l1 * l1 - l2 * l2 + d * d) / (2.0 * d)
+    h = float(np.sqrt(max(l1 * l1 - a * a, 0.0)))
+    return hip + a * u + h * kp, hip + d * u
+
+
+def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, lengths: np.ndarray) -> np.ndarray:
+    """Joints [N, 22, 3] with the feet locked (module doc). ``contact`` [N, 4] the raw
+    contact channels, ``given`` bool [N], ``lengths`` [N, 22] the bone lengths."""
+    out = np.array(joints, dtype=np.float64, copy=True)
+    contact = np.asarray(contact, dtype=np.float64)
+    given = np.asarray(given, dtype=bool)
+    lengths = np.asarray(lengths, dtype=np.float64)
+    for hip, knee, ankle, foot, ca, cf in LEGS:
+        wa, da = lock_targets(out[:, ankle], contact[:, ca], given)
+        wf, df = lock_targets(out[:, foot], contact[:, cf], given)
+        for t in np.nonzero((wa > 0) | (wf > 0))[0]:
+            ta = out[t, ankle].copy()
+            tf = out[t, foot].copy()
+            ta[[0, 2]] += da[t] + (1.0 - wa[t]) * df[t]
+            tf[[0, 2]] += df[t] + (1.0 - wf[t]) * da[t]
+            k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
+            f = tf - a
+            nf = float(np.linalg.norm(f))
+            f = (out[t, foot] - out[t, ankle]) if nf < 1e-9 else f
+            out[t, knee], out[t, ankle] = k, a
+            out[t, foot] = a + f / np.linalg.norm(f) * lengths[t, foot]
+    return out

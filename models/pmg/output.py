@@ -1,0 +1,69 @@
+"""From generated features to the joints and rotations a user gets: the output stages in
+order (docs/contract.md section 7).
+
+1. ``pmg.decode``: root yaw, XZ and height from the velocity channels, anchored to the
+   given frames; joints from ric;
+2. ``pmg.skeleton``: IK to bone directions, FK on the keyframes' bone lengths (the
+   reference skeleton without keyframes);
+3. ``pmg.footlock``: feet pinned while the contact channels say so (``foot_lock``);
+4. given frames are set to the given poses exactly (the stages above reproduce them to
+   round-off; this makes it exact);
+5. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
+   the final joints (``pmg.skeleton.inverse_kinematics``).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from . import decode, footlock, skeleton
+from .motion import PMG_CONTACT, CanonicalTransform, output_placement
+
+
+@dataclass
+class Output:
+    joints: np.ndarray  # f32 [N, 22, 3] world space (rows outside `known` are 0)
+    rotations: np.ndarray  # f32 [N, 22, 4] (w, x, y, z), pmg.skeleton's layout
+    placement: CanonicalTransform  # joints = placement.invert(canonical joints)
+
+
+def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None,
+                     foot_lock: bool = True) -> np.ndarray:
+    """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-4);
+    rows outside ``known`` are 0."""
+    raw = np.asarray(raw, dtype=np.float64)
+    n = len(raw)
+    given = np.asarray(given, dtype=bool).reshape(n)
+    known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
+    decoded = decode.decode_joints(raw, given, known)
+    lengths = skeleton.frame_bone_lengths(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
+    out = np.zeros_like(decoded)
+    for lo, hi in decode.runs(known):
+        p, _ = skeleton.rebuild(decoded[lo:hi], lengths[lo:hi])
+        if foot_lock:
+            p = footlock.lock_feet(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi])
+        out[lo:hi] = p
+    out[given] = decoded[given]
+    return out
+
+
+def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
+           known: np.ndarray | None = None, foot_lock: bool = True,
+           placement: CanonicalTransform | None = None) -> Output:
+    """World joints and rotations of raw canonical features [N, 267]. ``transform`` is the
+    keyframes' canonical transform; ``placement`` (when known, e.g. from an earlier stage)
+    overrides the one derived here (with no given frame it is fixed by frame 0)."""
+    given = np.asarray(given, dtype=bool)
+    canon = canonical_joints(raw, given, known, foot_lock)
+    if placement is None:
+        placement = output_placement(transform, bool(given.any()), canon[0].astype(np.float32))
+    world = placement.invert(canon).astype(np.float64)
+    n = len(world)
+    known_m = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
+    rot = np.zeros(world.shape[:-1] + (4,))
+    rot[..., 0] = 1.0
+    rot[known_m] = skeleton.inverse_kinematics(world[known_m])
+    world[~known_m] = 0.0
+    return Output(joints=world.astype(np.float32), rotations=rot.astype(np.float32), placement=placement)
