@@ -9,7 +9,7 @@ Figures (every definition is in docs/results.md, which this script writes):
 - keyframe error: joint distance between the output and the given poses at the given frames
   (max and mean, metres);
 - MPJPE (metres, world space) against the real clip at the frames that were not given, with
-  1, 2 and 4 given frames at seeded random positions, for each K of ``--stages``, with two
+  1, 2, 4 and 8 given frames at seeded random positions, for each K of ``--stages``, with two
   trivial baselines from the same given frames (hold the nearest given pose; linear
   interpolation between given poses);
 - transition at given frames: joint displacement between a given frame and its neighbours
@@ -18,7 +18,20 @@ Figures (every definition is in docs/results.md, which this script writes):
   for the generated motions and for the real clips;
 - text control, from one standing pose at frame 0: "a person walks forward" against "a person
   waves the right hand" (root travel), "a person raises the left hand" against "a person
-  raises the right hand" (which wrist is higher when a wrist is highest), over several seeds.
+  raises the right hand" (which wrist is higher when a wrist is highest), over several seeds;
+- motion quality (issue 9), for every setting and row (PMG at each K, hold, lerp) and for the
+  real takes: root and all-joint acceleration, planted-foot slide speed and the share of
+  planted frame pairs sliding over 0.5 m/s, bone-length variation, lowest foot height, the
+  largest keyframe error;
+- text-only travel of the walk prompts (120 frames, no keyframe, K = 3): root travel and
+  path length per seed;
+- one picture (PNG): root paths seen from above and foot heights over time, model vs real
+  vs lerp, for a few test takes;
+- a "Done when" block: each criterion of issue 9 with its measured value and whether it holds.
+
+The motion goes through the public generation path (``EvalModel.generate``:
+``pmg.sampler.generate_bundle`` / ``generate_with``), so the output stages (decoding,
+skeleton, foot locking) are evaluated as they ship.
 
 The metric functions are plain numpy on joints [N, 22, 3] (metres, +Y up, 20 fps) and are
 tested on constructed motions (tests/test_evaluate.py).
@@ -30,6 +43,7 @@ import argparse
 import datetime as _dt
 import json
 import math
+import os
 import platform
 import shlex
 import sys
@@ -59,6 +73,26 @@ __all__ = [
     "foot_skating",
     "root_travel",
     "wrist_lift",
+    "PLANT_HEIGHT",
+    "SLIDE_SPEED",
+    "LOW_FOOT_JOINTS",
+    "BONES",
+    "WALK_PROMPT",
+    "acceleration_sums",
+    "mean_acceleration",
+    "root_acceleration",
+    "joint_acceleration",
+    "planted_slide_sums",
+    "planted_foot_slide",
+    "bone_length_variation",
+    "bone_variation",
+    "lowest_foot_height",
+    "mean_lowest_foot",
+    "path_length",
+    "motion_quality",
+    "walk_prompts",
+    "write_figure",
+    "render_done_when",
     "EvalModel",
     "load_model",
     "TestClip",
@@ -70,13 +104,13 @@ __all__ = [
     "main",
 ]
 
-FORMAT = "pmg-eval/1"
+FORMAT = "pmg-eval/2"  # 2: given_8, quality, text_travel, figure, done_when
 FPS = M.FPS
 LEFT_WRIST, RIGHT_WRIST = 20, 21
 FOOT_JOINTS = (10, 11)  # left_foot, right_foot (the ball of the foot; HumanML3D's foot joints)
 SKATE_HEIGHT = 0.05  # m: a foot joint counts as near the floor below this height
 SKATE_DISTANCE = 0.025  # m per frame (0.5 m/s at 20 fps): a near-floor foot moving more is skating
-GIVEN_COUNTS = (1, 2, 4)
+GIVEN_COUNTS = (1, 2, 4, 8)
 
 # Text control prompts, in the words of the caption vocabulary (docs/data.md section 6).
 CONTROL_PROMPTS = {
@@ -243,6 +277,135 @@ def wrist_lift(joints, left: int = LEFT_WRIST, right: int = RIGHT_WRIST) -> tupl
     yl, yr = j[:, left, 1], j[:, right, 1]
     t = int(np.argmax(np.maximum(yl, yr)))
     return float(yl[t] - yr[t]), t
+
+
+# --- motion quality (issue 9): what an animator sees in the motion itself -----------------------
+
+PLANT_HEIGHT = 0.05  # m: a foot joint below this height in two consecutive frames is planted
+SLIDE_SPEED = 0.5  # m/s: a planted foot moving faster than this is sliding
+LOW_FOOT_JOINTS = (7, 8, 10, 11)  # ankles and feet: the lowest of them is where the motion meets the floor
+BONES = tuple((M.PARENTS[j], j) for j in range(1, M.NUM_JOINTS))  # 21 bones, parent -> joint
+WALK_PROMPT = "a person walks forward"
+TRAVEL_RANGE = (3.0, 12.0)  # m: what the issue wants of a 120-frame WALK_PROMPT
+BONE_VARIATION_LIMIT = 0.005  # std/mean: 0.5 %
+KEYFRAME_LIMIT = 1e-4  # m
+
+
+def _motion_list(motions) -> list[np.ndarray]:
+    if isinstance(motions, np.ndarray) and motions.ndim == 3:
+        motions = [motions]
+    out = [_joints(m) for m in motions]
+    if not out:
+        raise ValueError("no motion")
+    return out
+
+
+def acceleration_sums(joints, fps: float = FPS, joints_idx: Sequence[int] | None = None) -> tuple[float, int]:
+    """(sum, count) of ``|p[t+1] - 2 p[t] + p[t-1]| * fps^2`` (m/s^2) over the inner frames t
+    and the chosen joints (all when None) of one motion [N, 22, 3]."""
+    j = _joints(joints)
+    if joints_idx is not None:
+        j = j[:, list(joints_idx)]
+    if len(j) < 3:
+        return 0.0, 0
+    a = np.linalg.norm(j[2:] - 2.0 * j[1:-1] + j[:-2], axis=-1) * fps * fps
+    return float(a.sum()), int(a.size)
+
+
+def mean_acceleration(motions, fps: float = FPS, joints_idx: Sequence[int] | None = None) -> float:
+    """Mean acceleration magnitude (m/s^2) over the inner frames, the chosen joints and all the
+    motions (pooled: every frame counts once). ``joints_idx=(0,)``: the root; None: all 22."""
+    s = n = 0
+    for m in _motion_list(motions):
+        a, c = acceleration_sums(m, fps, joints_idx)
+        s += a
+        n += c
+    return s / n if n else float("nan")
+
+
+def root_acceleration(motions, fps: float = FPS) -> float:
+    """Mean root (joint 0) acceleration (m/s^2), see :func:`mean_acceleration`."""
+    return mean_acceleration(motions, fps, (0,))
+
+
+def joint_acceleration(motions, fps: float = FPS) -> float:
+    """Mean acceleration (m/s^2) over all 22 joints, see :func:`mean_acceleration`."""
+    return mean_acceleration(motions, fps, None)
+
+
+def planted_slide_sums(joints, fps: float = FPS, height: float = PLANT_HEIGHT, fast: float = SLIDE_SPEED,
+                       feet: Sequence[int] = FOOT_JOINTS) -> dict:
+    """Per foot and pair of consecutive frames where that foot is below ``height`` in both
+    frames (a planted pair): the sum of horizontal (XZ) speeds (m/s), the number of planted
+    pairs, and how many of them are faster than ``fast`` (m/s)."""
+    j = _joints(joints)
+    p = j[:, list(feet)]  # [N, F, 3]
+    if len(p) < 2:
+        return {"speed_sum": 0.0, "planted": 0, "fast": 0}
+    v = np.linalg.norm(p[1:, :, [0, 2]] - p[:-1, :, [0, 2]], axis=-1) * fps  # [N-1, F]
+    low = (p[1:, :, 1] < height) & (p[:-1, :, 1] < height)
+    return {"speed_sum": float(v[low].sum()), "planted": int(low.sum()), "fast": int((v[low] > fast).sum())}
+
+
+def planted_foot_slide(motions, fps: float = FPS, height: float = PLANT_HEIGHT, fast: float = SLIDE_SPEED,
+                       feet: Sequence[int] = FOOT_JOINTS) -> dict:
+    """Planted-foot slide of one motion or pooled over several: ``speed`` (m/s), the mean
+    horizontal speed of a planted foot (NaN when no foot is ever planted); ``share_fast``, the
+    fraction of planted pairs faster than ``fast``; ``planted_pairs``, how many there are."""
+    s = {"speed_sum": 0.0, "planted": 0, "fast": 0}
+    for m in _motion_list(motions):
+        for k, v in planted_slide_sums(m, fps, height, fast, feet).items():
+            s[k] += v
+    n = s["planted"]
+    return {"speed": s["speed_sum"] / n if n else float("nan"),
+            "share_fast": s["fast"] / n if n else float("nan"), "planted_pairs": n}
+
+
+def bone_length_variation(joints) -> np.ndarray:
+    """[21]: per bone (parent -> joint, :data:`BONES`), std / mean of its length over the
+    frames of one motion [N, 22, 3] (population std; 0 for a rigid skeleton)."""
+    j = _joints(joints)
+    lens = M.bone_lengths(j)[:, 1:]  # [N, 21], the bones in joint order 1..21
+    mean = lens.mean(axis=0)
+    return np.where(mean > 0, lens.std(axis=0) / np.where(mean > 0, mean, 1.0), 0.0)
+
+
+def bone_variation(motions) -> float:
+    """Mean over bones and motions of :func:`bone_length_variation` (a fraction: 0.005 is
+    0.5 %); every motion counts once, whatever its length."""
+    return float(np.mean([bone_length_variation(m).mean() for m in _motion_list(motions)]))
+
+
+def lowest_foot_height(joints, feet: Sequence[int] = LOW_FOOT_JOINTS) -> float:
+    """The lowest y (m) of the ankle and foot joints over the motion: about 0 for a motion on
+    the floor, above it for a floating one, below it for one sinking into the floor."""
+    return float(_joints(joints)[:, list(feet), 1].min())
+
+
+def mean_lowest_foot(motions) -> float:
+    """:func:`lowest_foot_height` averaged over the motions (m)."""
+    return float(np.mean([lowest_foot_height(m) for m in _motion_list(motions)]))
+
+
+def path_length(joints) -> float:
+    """Length (m) of the root's horizontal (XZ) path: the sum of its per-frame steps."""
+    r = _joints(joints)[:, 0, [0, 2]]
+    return float(np.linalg.norm(np.diff(r, axis=0), axis=-1).sum())
+
+
+def motion_quality(motions, fps: float = FPS) -> dict:
+    """The quality figures of a set of motions, JSON-ready (None where undefined): root and
+    all-joint acceleration (m/s^2), planted-foot slide speed (m/s) and share over
+    :data:`SLIDE_SPEED`, bone-length variation (percent), lowest foot height (m)."""
+    ms = _motion_list(motions)
+    sl = planted_foot_slide(ms, fps)
+    return {"motions": len(ms),
+            "root_accel_mps2": _r(root_acceleration(ms, fps)),
+            "joint_accel_mps2": _r(joint_acceleration(ms, fps)),
+            "slide_speed_mps": _r(sl["speed"]), "slide_share": _r(sl["share_fast"]),
+            "planted_pairs": sl["planted_pairs"],
+            "bone_variation_pct": _r(100.0 * bone_variation(ms)),
+            "lowest_foot_m": _r(mean_lowest_foot(ms))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -419,21 +582,194 @@ def _r(x, nd: int = 4):
     return round(float(x), nd)
 
 
+def walk_prompts(root: str | Path, limit: int = 4) -> list[str]:
+    """The text-only travel prompts: :data:`WALK_PROMPT` first, then the most frequent other
+    captions of the dataset's ``texts/`` that start with "a person walks" (ties in alphabetical
+    order), ``limit`` prompts in all."""
+    from collections import Counter
+
+    from pmg.data import read_captions
+
+    counts: Counter = Counter()
+    tdir = Path(root) / "texts"
+    for p in sorted(tdir.glob("*.txt")) if tdir.is_dir() else ():
+        try:
+            caps = read_captions(p)
+        except Exception:  # a malformed file is the data checker's business, not this list's
+            continue
+        for c in caps:
+            t = " ".join(c.text.strip().lower().split())
+            if t.startswith("a person walks") and t != WALK_PROMPT:
+                counts[t] += 1
+    extra = [t for t, _ in sorted(counts.items(), key=lambda kv: (-kv[1], kv[0]))]
+    return [WALK_PROMPT, *extra][:max(1, int(limit))]
+
+
+def _figure_clips(clips: Sequence[TestClip], n: int) -> list[int]:
+    """Indices of ``n`` evaluated clips for the picture, in clip order: half (rounded up) whose
+    real root path turns most (path length minus straight-line travel), the rest whose path is
+    longest among the others (the picture shows paths: still clips would show dots)."""
+    idx = list(range(len(clips)))
+    turn = sorted(idx, key=lambda i: (-(path_length(clips[i].joints) - root_travel(clips[i].joints)), i))
+    pick = turn[:(n + 1) // 2]
+    rest = sorted((i for i in idx if i not in pick), key=lambda i: (-path_length(clips[i].joints), i))
+    return sorted(pick + rest[:n - len(pick)])
+
+
+def write_figure(path: str | Path, runs: Sequence[dict], fps: float = FPS) -> Path:
+    """One PNG: per run (a test take), the root path seen from above (X right, Z up) and the
+    foot heights (joints 10, 11) over time, for the model, the real take and lerp; the given
+    frames are marked. ``runs``: dicts with id, caption, frames, real, model, lerp, label."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    n = len(runs)
+    fig, axes = plt.subplots(3, n, figsize=(4.2 * n, 10.5), squeeze=False,
+                             gridspec_kw={"height_ratios": [1.4, 1.0, 1.0]})
+    styles = (("real", "real take", "black", "-", 1.6), ("model", None, "tab:blue", "-", 1.3),
+              ("lerp", "lerp", "tab:orange", "--", 1.3))
+    feet = ((FOOT_JOINTS[0], "left foot"), (FOOT_JOINTS[1], "right foot"))
+    for c, run in enumerate(runs):
+        top = axes[0][c]
+        frames = list(run["frames"])
+        for key, label, color, ls, lw in styles:
+            j = np.asarray(run[key], np.float64)
+            top.plot(j[:, 0, 0], j[:, 0, 2], ls, color=color, lw=lw + 0.3, label=label or run["label"])
+            top.plot(j[0, 0, 0], j[0, 0, 2], "o", color=color, ms=4, mfc="white")  # the start
+            t = np.arange(len(j)) / fps
+            for r, (fj, _) in enumerate(feet):
+                axes[1 + r][c].plot(t, j[:, fj, 1], ls, color=color, lw=lw)
+        real = np.asarray(run["real"], np.float64)
+        top.plot(real[frames, 0, 0], real[frames, 0, 2], "D", color="tab:red", ms=7, mfc="none", mew=1.8,
+                 label="given frames", zorder=5)
+        top.set_aspect("equal", adjustable="datalim")
+        top.set_xlabel("x (m)")
+        top.set_ylabel("z (m)")
+        cap = run["caption"] if len(run["caption"]) <= 44 else run["caption"][:42] + "..."
+        top.set_title(f"{run['id']}\n\"{cap}\"", fontsize=8)
+        top.grid(alpha=0.3)
+        for r, (fj, name) in enumerate(feet):
+            ax = axes[1 + r][c]
+            for f in frames:
+                ax.axvline(f / fps, color="tab:red", lw=0.8, alpha=0.6)
+            ax.axhline(PLANT_HEIGHT, color="grey", lw=0.8, ls=":")
+            ax.axhline(0.0, color="grey", lw=0.6)
+            ax.set_xlabel("time (s)")
+            ax.set_ylabel(f"{name} ({fj}) height (m)")
+            ax.grid(alpha=0.3)
+        if c == 0:
+            top.legend(fontsize=7.5, loc="best")
+            axes[1][0].text(0.01, 0.98, f"red lines: given frames; dotted: {100 * PLANT_HEIGHT:.0f} cm (planted below)",
+                            transform=axes[1][0].transAxes, fontsize=7, va="top")
+    fig.suptitle("Root paths seen from above (top) and foot heights over time (below): model vs real take vs lerp",
+                 fontsize=11)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
+
+
+def _done_when(ev: dict) -> list[dict]:
+    """The issue's "Done when" criteria, each with what was measured and whether it holds
+    (None: not measured in this run). Computed from the evaluation dict, nothing hard-coded."""
+    ks = ev["settings"]["stages"]
+    q = ev["quality"]
+    out = []
+
+    def k_holds(oks: dict) -> bool | None:
+        vals = [v for v in oks.values() if v is not None]
+        return None if not vals else all(vals)
+
+    for g in (2, 4):
+        row = q["rows"].get(f"given_{g}")
+        if row is None:
+            out.append({"criterion": f"mean joint error at non-given frames <= lerp's, {g} given frames",
+                        "measured": f"not run ({g} given frames not among the settings)", "holds": None})
+            continue
+        lerp = row["lerp"]["mpjpe_m"]
+        oks = {k: (None if row[f"pmg_k{k}"]["mpjpe_m"] is None or lerp is None
+                   else row[f"pmg_k{k}"]["mpjpe_m"] <= lerp) for k in ks}
+        out.append({"criterion": f"mean joint error at non-given frames <= lerp's, {g} given frames",
+                    "measured": ", ".join(f"K={k} {_cm(row[f'pmg_k{k}']['mpjpe_m'])} cm" for k in ks)
+                    + f"; lerp {_cm(lerp)} cm",
+                    "values": {**{f"pmg_k{k}": row[f"pmg_k{k}"]["mpjpe_m"] for k in ks}, "lerp": lerp},
+                    "per_k": {f"k{k}": v for k, v in oks.items()}, "holds": k_holds(oks)})
+    real = q["real"]
+    allg = q["all_given"]
+    for field, name, unit in (("root_accel_mps2", "root acceleration", "m/s^2"),
+                              ("slide_speed_mps", "planted-foot slide speed", "m/s")):
+        r = real[field]
+        oks = {k: (None if r is None or allg[f"pmg_k{k}"][field] is None else allg[f"pmg_k{k}"][field] <= 2 * r)
+               for k in ks}
+        out.append({"criterion": f"{name} <= 2x the real takes'",
+                    "measured": ", ".join(f"K={k} {_f(allg[f'pmg_k{k}'][field], 2)}" for k in ks)
+                    + f"; real {_f(r, 2)}, limit {_f(None if r is None else 2 * r, 2)} {unit}",
+                    "values": {**{f"pmg_k{k}": allg[f"pmg_k{k}"][field] for k in ks}, "real": r},
+                    "per_k": {f"k{k}": v for k, v in oks.items()}, "holds": k_holds(oks)})
+    lim = 100 * BONE_VARIATION_LIMIT
+    oks = {k: (None if allg[f"pmg_k{k}"]["bone_variation_pct"] is None
+               else allg[f"pmg_k{k}"]["bone_variation_pct"] <= lim) for k in ks}
+    out.append({"criterion": f"bone-length variation <= {lim:g}%",
+                "measured": ", ".join(f"K={k} {_f(allg[f'pmg_k{k}']['bone_variation_pct'], 3)}%" for k in ks)
+                + f"; real {_f(real['bone_variation_pct'], 3)}%",
+                "values": {**{f"pmg_k{k}": allg[f"pmg_k{k}"]["bone_variation_pct"] for k in ks},
+                           "real": real["bone_variation_pct"]},
+                "per_k": {f"k{k}": v for k, v in oks.items()}, "holds": k_holds(oks)})
+    kmax = max([ev["keyframe_error_m"][f"pmg_k{k}"]["max"] for k in ks] + [ev["text_control"]["keyframe_error"]["max"]])
+    out.append({"criterion": f"keyframes met to {KEYFRAME_LIMIT:g} m",
+                "measured": f"max joint error at the given frames {kmax:.2e} m (every K, every setting, "
+                            "and the text-control runs)",
+                "values": {"max_m": kmax}, "holds": bool(kmax <= KEYFRAME_LIMIT)})
+    tt = ev["text_travel"]
+    w = tt["runs"].get(WALK_PROMPT)
+    lo, hi = tt["target_range_m"]
+    if w is None:
+        out.append({"criterion": f"{tt['frames']}-frame \"{WALK_PROMPT}\" travels {lo:g} to {hi:g} m",
+                    "measured": "not run", "holds": None})
+    else:
+        inside = sum(1 for v in w["travel_m"] if v is not None and lo <= v <= hi)
+        out.append({"criterion": f"{tt['frames']}-frame \"{WALK_PROMPT}\" travels {lo:g} to {hi:g} m",
+                    "measured": f"mean {_f(w['travel_mean_m'], 2)} m (seeds: "
+                                f"{', '.join(_f(v, 2) for v in w['travel_m'])}); {inside}/{tt['seeds']} seeds in range",
+                    "values": {"travel_m": w["travel_m"], "seeds_in_range": inside},
+                    "holds": bool(inside == tt["seeds"])})
+    tc = ev["text_control"]
+    n = tc["seeds"]
+    ww, rl = tc["walk_vs_wave"], tc["raise_left"]
+    right_ok = sum(1 for v in rl["right_prompt"] if v is not None and v < 0)
+    out.append({"criterion": f"text control holds on {n} of {n} seeds (walk vs wave, left vs right hand)",
+                "measured": f"walk > wave {ww['seeds_holding']}/{n}, left hand up {rl['seeds_holding']}/{n}, "
+                            f"right hand up {right_ok}/{n}",
+                "values": {"walk_vs_wave": ww["seeds_holding"], "raise_left": rl["seeds_holding"],
+                           "raise_right": right_ok, "seeds": n},
+                "holds": bool(ww["seeds_holding"] == n and rl["seeds_holding"] == n and right_ok == n)})
+    return out
+
+
 def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_clips: int = 32, seed: int = 0,
              stages: Sequence[int] = (1, 3), steps: int | None = None, guidance: float | None = None,
              given_counts: Sequence[int] = GIVEN_COUNTS, control_seeds: int = 5, control_frames: int = 80,
+             travel_seeds: int = 5, travel_frames: int = 120, travel_stages: int = 3, travel_prompts: int = 4,
+             figure: str | Path | None = None, figure_clips: int = 4,
              command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
-    """Run every figure; returns the "evaluation" dict (JSON-ready)."""
+    """Run every figure; returns the "evaluation" dict (JSON-ready). With ``figure`` (a PNG
+    path) also draws the picture of :func:`write_figure`."""
     log = log or (lambda s: None)
     t_start = time.time()
     load0 = _loadavg()
     steps = int(steps if steps is not None else model.defaults["steps"])
     guidance = float(guidance if guidance is not None else model.defaults["guidance"])
     stages = [int(k) for k in stages]
+    given_counts = [int(g) for g in given_counts]
     control_stages = int(model.defaults["stages"])
     min_frames = max(model.min_frames, max(given_counts) + 1)
     clips, eligible = load_clips(data_root, split, n_clips, min_frames, model.max_frames, seed)
     control_frames = int(min(max(control_frames, model.min_frames), model.max_frames))
+    travel_frames = int(min(max(travel_frames, model.min_frames), model.max_frames))
     log(f"{len(clips)} of {eligible} eligible {split} clips; K in {stages}, {steps} steps, guidance {guidance}")
 
     n_gen = 0
@@ -445,13 +781,20 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         j = model.generate(text, n, kfs, k, steps, guidance, s)
         gen_time += time.time() - t0
         n_gen += 1
-        return j
+        return np.asarray(j, np.float32)
 
     kf_err = {k: [] for k in stages}  # per K: per-joint errors at given frames
     cols = ["hold", "lerp", *[f"k{k}" for k in stages]]
     rows = {g: {"frames": 0, **{c: [] for c in cols}} for g in given_counts}
     rows_local = {g: {c: [] for c in cols} for g in given_counts}
     jumps = {"real": [], **{f"k{k}": [] for k in stages}}
+    motions = {g: {c: [] for c in cols} for g in given_counts}  # the whole motions, per setting and row
+    row_kf = {g: {c: [] for c in cols} for g in given_counts}  # max keyframe error per motion
+
+    fig_g = 4 if 4 in given_counts else (2 if 2 in given_counts else given_counts[-1])
+    fig_k = travel_stages if travel_stages in stages else stages[-1]
+    fig_idx = set(_figure_clips(clips, figure_clips)) if figure else set()
+    fig_runs = []
 
     def score(g, col, motion, real):  # motion, real: the frames that were not given
         rows[g][col].append(joint_errors(motion, real))
@@ -468,19 +811,28 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
             poses = clip.joints[frames]
             real = clip.joints[other]
             rows[g]["frames"] += len(other)
-            score(g, "hold", hold_baseline(n, frames, poses)[other], real)
-            score(g, "lerp", lerp_baseline(n, frames, poses)[other], real)
+            base = {"hold": hold_baseline(n, frames, poses), "lerp": lerp_baseline(n, frames, poses)}
+            for col, mo in base.items():
+                score(g, col, mo[other], real)
+                motions[g][col].append(mo)
+                row_kf[g][col].append(keyframe_error(mo, kfs)[0])
             jr, nj = transition_jump(clip.joints, frames)
             if nj:
                 jumps["real"].append((jr, nj))
             for k in stages:
                 out = gen(clip.caption, n, kfs, k, _derive(seed, ci, g))
                 score(g, f"k{k}", out[other], real)
-                kf_err[k].append(np.stack([joint_errors(out[f], p) for f, p in kfs]))
+                e = np.stack([joint_errors(out[f], p) for f, p in kfs])
+                kf_err[k].append(e)
+                row_kf[g][f"k{k}"].append(float(e.max()))
                 jg, nj = transition_jump(out, frames)
                 if nj:
                     jumps[f"k{k}"].append((jg, nj))
                 generated[k].append(out)
+                motions[g][f"k{k}"].append(out)
+                if ci in fig_idx and g == fig_g and k == fig_k:
+                    fig_runs.append({"id": clip.id, "caption": clip.caption, "frames": frames, "real": clip.joints,
+                                     "model": out, "lerp": base["lerp"], "label": f"PMG K={k}"})
         log(f"clip {ci + 1}/{len(clips)} {clip.id} ({n} frames): {n_gen} generations, {gen_time:.0f} s")
 
     def pooled(lst):
@@ -504,9 +856,9 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         return (_r(sum(v * c for v, c in lst) / nn), nn) if nn else (None, 0)
 
     trans = {}
-    for key, lst in jumps.items():
+    for kk, lst in jumps.items():
         v, nn = wmean(lst)
-        trans["real" if key == "real" else f"pmg_{key}"] = {"mean_m": v, "pairs": nn}
+        trans["real" if kk == "real" else f"pmg_{kk}"] = {"mean_m": v, "pairs": nn}
 
     def skate(ms):
         s = foot_skating(ms)
@@ -514,6 +866,30 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
                 "near_floor": _r(s["near_floor"]), "frame_pairs": s["frame_pairs"]}
 
     fs = {"real": skate([c.joints for c in clips]), **{f"pmg_k{k}": skate(generated[k]) for k in stages}}
+
+    # motion quality: per setting and row, pooled over the settings, and the real takes
+    quality_rows = {}
+    for g in given_counts:
+        quality_rows[f"given_{g}"] = {
+            key(c): {"mpjpe_m": mp[f"given_{g}"][key(c)], **motion_quality(motions[g][c]),
+                     "keyframe_error_max_m": float(f"{max(row_kf[g][c]):.3g}")} for c in cols}
+    all_given = {key(c): motion_quality([m for g in given_counts for m in motions[g][c]]) for c in cols}
+    quality = {
+        "measures": {
+            "root_accel_mps2": "mean over inner frames and motions of |p[t+1] - 2 p[t] + p[t-1]| * fps^2, joint 0",
+            "joint_accel_mps2": "the same over all 22 joints",
+            "slide_speed_mps": f"mean horizontal speed of a foot joint ({FOOT_JOINTS[0]}, {FOOT_JOINTS[1]}) over "
+                               f"the frame pairs where it is below {PLANT_HEIGHT} m in both frames",
+            "slide_share": f"share of those planted pairs faster than {SLIDE_SPEED} m/s",
+            "bone_variation_pct": "std/mean of each bone's length over the frames, mean over the 21 bones "
+                                  "and the motions, percent",
+            "lowest_foot_m": f"minimum y of joints {', '.join(map(str, LOW_FOOT_JOINTS))} over the motion, "
+                             "mean over motions",
+        },
+        "rows": quality_rows,
+        "all_given": all_given,
+        "real": motion_quality([c.joints for c in clips]),
+    }
 
     # text control
     pose_id, pose = standing_pose(clips)
@@ -552,9 +928,31 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         "keyframe_error": {"max": float(f"{ce.max():.3g}"), "mean": float(f"{ce.mean():.3g}")},
     }
 
+    # text-only travel of the walk prompts: no keyframe, the motion starts at the origin
+    prompts = walk_prompts(data_root, travel_prompts)
+    runs = {}
+    for text in prompts:
+        outs = [gen(text, travel_frames, [], travel_stages, _derive(seed, 2_000_000, s)) for s in range(travel_seeds)]
+        tr = [root_travel(j) for j in outs]
+        pl = [path_length(j) for j in outs]
+        runs[text] = {"travel_m": [_r(v) for v in tr], "path_m": [_r(v) for v in pl],
+                      "travel_mean_m": _r(np.mean(tr)), "path_mean_m": _r(np.mean(pl)),
+                      "root_accel_mps2": _r(root_acceleration(outs)),
+                      "slide_speed_mps": _r(planted_foot_slide(outs)["speed"])}
+    log(f"text-only travel: {len(prompts)} prompts x {travel_seeds} seeds, {travel_frames} frames")
+    travel = {"frames": travel_frames, "stages": travel_stages, "seeds": travel_seeds, "prompts": prompts,
+              "target_prompt": WALK_PROMPT, "target_range_m": list(TRAVEL_RANGE), "runs": runs}
+
+    fig_info = None
+    if figure and fig_runs:
+        fig_path = write_figure(figure, fig_runs)
+        fig_info = {"path": str(fig_path), "clips": [r["id"] for r in fig_runs], "given_frames": fig_g,
+                    "stages": fig_k}
+        log(f"wrote {fig_path}")
+
     total = time.time() - t_start
     load = _loadavg()
-    return {
+    ev = {
         "format": FORMAT,
         "date": _dt.datetime.now(_dt.timezone.utc).replace(microsecond=0).isoformat(),
         "command": command,
@@ -564,18 +962,26 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         "settings": {"seed": seed, "stages": stages, "steps": steps, "guidance": guidance,
                      "given_counts": list(given_counts), "skate_height_m": SKATE_HEIGHT,
                      "skate_distance_m": SKATE_DISTANCE, "foot_joints": list(FOOT_JOINTS), "fps": FPS,
-                     "control_seeds": control_seeds, "control_frames": control_frames},
+                     "control_seeds": control_seeds, "control_frames": control_frames,
+                     "plant_height_m": PLANT_HEIGHT, "slide_speed_mps": SLIDE_SPEED,
+                     "low_foot_joints": list(LOW_FOOT_JOINTS), "travel_seeds": travel_seeds,
+                     "travel_frames": travel_frames, "travel_stages": travel_stages},
         "keyframe_error_m": kfe,
         "mpjpe_m": mp,
         "mpjpe_root_relative_m": mp_local,
         "transition_m": trans,
         "foot_skating": fs,
+        "quality": quality,
         "text_control": control,
+        "text_travel": travel,
+        "figure": fig_info,
         "runtime": {"seconds": round(total, 1), "generations": n_gen,
                     "seconds_per_generation": round(gen_time / max(n_gen, 1), 3),
                     "machine": f"{platform.machine()}, {_cpu_count()} CPUs, python {platform.python_version()}",
                     "load_average_start": load0, "load_average_end": load},
     }
+    ev["done_when"] = _done_when(ev)
+    return ev
 
 
 def _loadavg() -> float | None:
@@ -633,8 +1039,33 @@ def _verdict(ev: dict, table: str, ks) -> str:
     return "PMG is below the better baseline: " + ", ".join(parts) + " rows."
 
 
-def render_results(ev: dict) -> str:
-    """docs/results.md from an evaluation dict."""
+def _yes(h) -> str:
+    return "n/a" if h is None else ("yes" if h else "**no**")
+
+
+def render_done_when(ev: dict) -> list[str]:
+    """The "Done when" block (issue 9): one row per criterion, measured value, holds."""
+    L = ["## Done when (issue 9)", "",
+         f"Measured by this run (`{ev['model']['model_id']}`, {ev['data']['clips']} `{ev['data']['split']}` takes of "
+         f"`{ev['data']['root']}`); the motion figures pool every setting of section 5 for each K. "
+         "Computed by `pmg-eval`, not typed in.", "",
+         "| criterion | measured | holds |", "|---|---|---|"]
+    crit = ev.get("done_when") or []
+    for c in crit:
+        per = c.get("per_k")
+        h = _yes(c["holds"])
+        if per and c["holds"] is False and any(per.values()):
+            h += " (" + ", ".join(f"K={k[1:]} {'yes' if v else 'no'}" for k, v in per.items()) + ")"
+        L.append(f"| {c['criterion']} | {c['measured']} | {h} |")
+    n_ok = sum(1 for c in crit if c["holds"])
+    L += ["", f"{n_ok} of {len(crit)} criteria hold. The issue's last criteria (the same figures on clips the "
+          "project has never seen; the test suite) are not measured here: rerun with `--data` on such clips.", ""]
+    return L
+
+
+def render_results(ev: dict, figure_href: str | None = None) -> str:
+    """docs/results.md from an evaluation dict. ``figure_href``: the picture's link from the
+    page (default: the file name of ``ev["figure"]["path"]``, i.e. next to the page)."""
     st, mo, da = ev["settings"], ev["model"], ev["data"]
     ks = st["stages"]
     L = []
@@ -643,6 +1074,8 @@ def render_results(ev: dict) -> str:
     a("")
     a("<!-- Written by `pmg-eval` (models/pmg/evaluate.py). Do not edit by hand: rerun the command below. -->")
     a("")
+    if ev.get("done_when"):
+        L.extend(render_done_when(ev))
     a(f"- Model: `{mo['model_id']}` ({mo['source']} `{mo['path']}`"
       + (f", {mo['training_steps']} training steps" if mo.get("training_steps") is not None else "")
       + (f", text encoder {mo['text_encoder']}" if mo.get("text_encoder") else "")
@@ -665,9 +1098,9 @@ def render_results(ev: dict) -> str:
     a("## 1. Keyframe error")
     a("")
     a("Distance between each joint of the output and of the given pose, at the given frames (all runs of section 2). "
-      "The sampler keeps the given dims of a given frame and the output is decoded from the absolute yaw, root "
-      "and `ric`, so this measures the whole keyframe path (canonical transform, encoding, normalization, "
-      "decoding, inverse transform); it should be float32 round-off.")
+      "The sampler keeps the given dims of a given frame and the joints come from the public generation path "
+      "(`pmg.sampler.generate_with`), so this measures the whole keyframe path (canonical transform, encoding, "
+      "normalization, decoding, output stages, inverse transform); it should stay below 1e-4 m.")
     a("")
     a("| | given frames | max (m) | mean (m) |")
     a("|---|---|---|---|")
@@ -682,7 +1115,8 @@ def render_results(ev: dict) -> str:
     a("")
     a("MPJPE: the mean over the frames of the clip that were not given and the 22 joints of the Euclidean "
       "distance (metres) between the generated and the real joint, in world space (no alignment: the root "
-      "trajectory counts). Given frames: 1, 2 or 4 distinct frames drawn uniformly from the clip "
+      f"trajectory counts). Given frames: {', '.join(map(str, st['given_counts']))} distinct frames drawn uniformly "
+      "from the clip "
       "(`numpy.random.default_rng([seed, clip index, count])`), the same for every row. Baselines from the same "
       "given poses: *hold* copies the nearest given pose (the earlier on a tie); *lerp* interpolates joint "
       "positions linearly between consecutive given frames and holds the first/last given pose outside them "
@@ -771,6 +1205,22 @@ def render_results(ev: dict) -> str:
       "means. The wrist frame is picked by the higher wrist, whichever it is, so a motion that raises neither hand "
       "scores around 0 of either sign, not a positive bias.")
     a("")
+    L.extend(_render_quality(ev))
+    L.extend(_render_travel(ev))
+    fg = ev.get("figure")
+    if fg:
+        href = figure_href or Path(fg["path"]).name
+        a("## 7. Picture")
+        a("")
+        a(f"{len(fg['clips'])} of the evaluated takes (half whose real root path turns most, the others whose path "
+          f"is longest), {fg['given_frames']} given frames, PMG K={fg['stages']} (the same runs as in sections 2 "
+          "and 5). Top: the root (joint 0) seen from above, X to the right and Z up, the start marked with a "
+          f"circle, the given frames with red diamonds. Below: the height of the foot joints {FOOT_JOINTS[0]} "
+          f"(left) and {FOOT_JOINTS[1]} (right) over time, the given frames as red lines, "
+          f"{100 * st.get('plant_height_m', PLANT_HEIGHT):.0f} cm dotted.")
+        a("")
+        a(f"![root paths and foot heights, model vs real vs lerp]({href})")
+        a("")
     a("## Reproduce")
     a("")
     a("```")
@@ -782,6 +1232,82 @@ def render_results(ev: dict) -> str:
       "checkpoint with PyTorch instead of a bundle's ONNX graphs.")
     a("")
     return "\n".join(L)
+
+
+def _render_quality(ev: dict) -> list[str]:
+    q = ev.get("quality")
+    if not q:
+        return []
+    st = ev["settings"]
+    ks = st["stages"]
+    ph, sv = st.get("plant_height_m", PLANT_HEIGHT), st.get("slide_speed_mps", SLIDE_SPEED)
+    fps = st["fps"]
+    L = ["## 5. Motion quality against the real takes", "",
+         "For every setting of section 2 (the same given frames, the same runs), the whole motions of each row "
+         "against the real test takes themselves. Definitions (world space, metres, "
+         f"{fps} fps, y up, y = 0 the floor):", "",
+         f"- **MPJPE**: section 2's mean joint error at the frames that were not given (cm).",
+         f"- **root acc.** / **all-joint acc.** (m/s^2): `|p[t+1] - 2 p[t] + p[t-1]| * {fps}^2` of joint 0 / of "
+         "all 22 joints, the mean over every inner frame (and joint) of every motion.",
+         f"- **slide** (m/s): for the foot joints {FOOT_JOINTS[0]} and {FOOT_JOINTS[1]}, every pair of consecutive "
+         f"frames where that foot is below {100 * ph:.0f} cm in both frames (planted): the mean horizontal (XZ) "
+         f"speed; **> {sv} m/s**: the share of those planted pairs faster than {sv} m/s; **planted**: their number.",
+         "- **bone var.** (%): per motion and bone (parent -> joint, 21 bones), std / mean of the bone's length "
+         "over the frames; the mean over bones and motions (0 for a rigid skeleton).",
+         f"- **lowest foot** (m): the minimum y of joints {', '.join(map(str, st.get('low_foot_joints', LOW_FOOT_JOINTS)))} "
+         "(ankles, feet) over the motion, the mean over motions: above 0 floats, below 0 sinks into the floor.",
+         "- **kf max** (m): the largest joint error at the given frames.",
+         "",
+         "Hold and lerp do not depend on K; with one given frame both hold the pose (a motion that does not move).",
+         "",
+         "| given | motion | MPJPE (cm) | root acc. | all-joint acc. | slide (m/s) | > " + f"{sv} m/s | planted | "
+         "bone var. (%) | lowest foot (m) | kf max (m) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|"]
+
+    def cells(r, kf=True):
+        return (f"{_f(r['root_accel_mps2'], 2)} | {_f(r['joint_accel_mps2'], 2)} | {_f(r['slide_speed_mps'], 3)} | "
+                f"{_f(r['slide_share'], 3)} | {r['planted_pairs']} | {_f(r['bone_variation_pct'], 3)} | "
+                f"{_f(r['lowest_foot_m'], 3)} | "
+                + (f"{r['keyframe_error_max_m']:.1e}" if kf and r.get("keyframe_error_max_m") is not None else "-")
+                + " |")
+
+    names = [(f"pmg_k{k}", f"PMG K={k}") for k in ks] + [("hold", "hold"), ("lerp", "lerp")]
+    for g in st["given_counts"]:
+        row = q["rows"][f"given_{g}"]
+        for col, name in names:
+            r = row[col]
+            a_ = f"| {g} | {name} | {_cm(r['mpjpe_m'])} | " + cells(r)
+            L.append(a_)
+    for col, name in names:
+        L.append(f"| all | {name} | - | " + cells(q["all_given"][col], kf=False))
+    L.append("| - | **real takes** | 0 | " + cells(q["real"], kf=False))
+    L += ["", "\"all\" pools the motions of every given count (the figures the \"Done when\" block compares with the "
+          "real takes).", ""]
+    return L
+
+
+def _render_travel(ev: dict) -> list[str]:
+    tt = ev.get("text_travel")
+    if not tt:
+        return []
+    lo, hi = tt["target_range_m"]
+    L = ["## 6. Text-only travel", "",
+         f"Walk prompts, no keyframe (the motion starts at the origin facing +Z), {tt['frames']} frames, "
+         f"K={tt['stages']}, {tt['seeds']} seeds (the same noise seeds for every prompt). The prompts: "
+         f"\"{tt['target_prompt']}\" and the most frequent other captions of the data starting with \"a person walks\". "
+         "**travel**: root XZ distance from frame 0 to the last (m); **path**: the length of the root's XZ path (m); "
+         "root acc. and slide as in section 5. "
+         f"The issue wants \"{tt['target_prompt']}\" to travel {lo:g} to {hi:g} m.", "",
+         "| prompt | travel per seed (m) | mean travel (m) | path per seed (m) | mean path (m) | root acc. (m/s^2) | "
+         "slide (m/s) |",
+         "|---|---|---|---|---|---|---|"]
+    for text in tt["prompts"]:
+        r = tt["runs"][text]
+        L.append(f"| \"{text}\" | {', '.join(_f(v, 2) for v in r['travel_m'])} | {_f(r['travel_mean_m'], 2)} | "
+                 f"{', '.join(_f(v, 2) for v in r['path_m'])} | {_f(r['path_mean_m'], 2)} | "
+                 f"{_f(r['root_accel_mps2'], 2)} | {_f(r['slide_speed_mps'], 3)} |")
+    L.append("")
+    return L
 
 
 def _summary(ev: dict) -> str:
@@ -801,6 +1327,11 @@ def _summary(ev: dict) -> str:
                f"{'holds' if w['holds'] else 'does not hold'} ({w['seeds_holding']}/{ev['text_control']['seeds']})")
     out.append(f"  raise left: {_f(r['left_mean'], 2)} m (right prompt {_f(r['right_mean'], 2)} m) -> "
                f"{'holds' if r['holds'] else 'does not hold'} ({r['seeds_holding']}/{ev['text_control']['seeds']})")
+    if ev.get("done_when"):
+        out.append("  done when (issue 9):")
+        for c in ev["done_when"]:
+            out.append(f"    [{'ok' if c['holds'] else ('--' if c['holds'] is None else 'NO')}] {c['criterion']}: "
+                       f"{c['measured']}")
     return "\n".join(out)
 
 
@@ -829,6 +1360,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--guidance", type=float, help="guidance scale (default: the bundle's)")
     p.add_argument("--control-seeds", type=int, default=5, help="seeds of the text-control runs (default 5)")
     p.add_argument("--control-frames", type=int, default=80, help="frames of the text-control runs (default 80)")
+    p.add_argument("--travel-seeds", type=int, default=5, help="seeds of the text-only travel runs (default 5)")
+    p.add_argument("--travel-frames", type=int, default=120, help="frames of the text-only travel runs (default 120)")
+    p.add_argument("--travel-prompts", type=int, default=4,
+                   help=f"walk prompts of the travel runs: {WALK_PROMPT!r} and the most frequent other "
+                        "'a person walks ...' captions of the data (default 4 in all)")
+    p.add_argument("--figure", help="write the picture (PNG) here (default: RESULTS-motion.png next to --results; "
+                                    "none without --results)")
+    p.add_argument("--figure-clips", type=int, default=4, help="test takes in the picture (default 4)")
+    p.add_argument("--no-figure", action="store_true", help="do not draw the picture")
     p.add_argument("--int8", action="store_true", help="use the bundle's int8 graphs")
     p.add_argument("--threads", type=int, default=0, help="ONNX Runtime / torch threads (0: library default)")
     p.add_argument("--clip-checkpoint", help="local CLIP directory (checkpoints with the CLIP text encoder)")
@@ -844,6 +1384,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         p.error("--seed must be >= 0")
     if a.control_seeds < 1:
         p.error("--control-seeds must be >= 1")
+    if a.travel_seeds < 1 or a.travel_prompts < 1 or a.figure_clips < 1:
+        p.error("--travel-seeds, --travel-prompts and --figure-clips must be >= 1")
     if a.write_manifest and not a.bundle:
         p.error("--write-manifest needs --bundle")
     if a.threads:
@@ -861,9 +1403,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if not data or not Path(data).is_dir():
         p.error(f"--data is needed (the model records {model.data_hint!r}, not a directory here)")
     command = "pmg-eval " + " ".join(shlex.quote(x) for x in (sys.argv[1:] if argv is None else list(argv)))
+    figure = None
+    if not a.no_figure:
+        if a.figure:
+            figure = Path(a.figure)
+        elif a.results:
+            r = Path(a.results)
+            figure = r.with_name(f"{r.stem}-motion.png")
     ev = evaluate(model, data, split=a.split, n_clips=a.clips, seed=a.seed, stages=a.stages, steps=a.steps,
                   guidance=a.guidance, control_seeds=a.control_seeds, control_frames=a.control_frames,
-                  command=command, log=log)
+                  travel_seeds=a.travel_seeds, travel_frames=a.travel_frames, travel_prompts=a.travel_prompts,
+                  figure=figure, figure_clips=a.figure_clips, command=command, log=log)
     if a.json:
         Path(a.json).write_text(json.dumps(ev, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if a.write_manifest:
@@ -871,7 +1421,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         log(f"wrote {Path(a.bundle) / 'manifest.json'} (evaluation)")
     if a.results:
         Path(a.results).parent.mkdir(parents=True, exist_ok=True)
-        Path(a.results).write_text(render_results(ev), encoding="utf-8")
+        href = None
+        if ev.get("figure"):
+            href = Path(os.path.relpath(Path(ev["figure"]["path"]).resolve(),
+                                        Path(a.results).resolve().parent)).as_posix()
+        Path(a.results).write_text(render_results(ev, href), encoding="utf-8")
         log(f"wrote {a.results}")
     print(_summary(ev))
     return 0

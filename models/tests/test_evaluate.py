@@ -164,7 +164,8 @@ def synth(tmp_path_factory):
 
 
 class LerpModel(E.EvalModel):
-    """'Generates' the lerp baseline of the keyframes (or the first keyframe held)."""
+    """'Generates' the lerp baseline of the keyframes; with none (text-only), a standing pose
+    carried along +Z at 1 m/s from the origin."""
 
     def __init__(self):
         super().__init__("stub", "-", "stub-lerp", None, np.zeros(267, np.float32), np.ones(267, np.float32),
@@ -175,15 +176,22 @@ class LerpModel(E.EvalModel):
 
     def generate(self, text, n_frames, keyframes, stages, steps, guidance, seed):
         self.calls.append((text, n_frames, [f for f, _ in keyframes], stages, steps, guidance, seed))
+        if not keyframes:
+            pose = _pose() - _pose()[0] * np.array([1.0, 0.0, 1.0])
+            j = np.repeat(pose[None], n_frames, axis=0)
+            j[..., 2] += (np.arange(n_frames) / E.FPS)[:, None]
+            return j.astype(np.float32)
         f = [int(a) for a, _ in keyframes]
         return E.lerp_baseline(n_frames, f, np.stack([p for _, p in keyframes]))
 
 
 def test_evaluate_wiring_with_a_stub_model(synth):
     m = LerpModel()
-    ev = E.evaluate(m, synth, n_clips=2, seed=0, stages=(1, 3), control_seeds=2, control_frames=48)
+    ev = E.evaluate(m, synth, n_clips=2, seed=0, stages=(1, 3), control_seeds=2, control_frames=48,
+                    travel_seeds=2, travel_frames=41, travel_prompts=2)
     assert ev["format"] == E.FORMAT and ev["data"]["clips"] == 2
-    for g in (1, 2, 4):
+    assert ev["settings"]["given_counts"] == [1, 2, 4, 8]
+    for g in (1, 2, 4, 8):
         r = ev["mpjpe_m"][f"given_{g}"]
         assert r["pmg_k1"] == r["pmg_k3"] == r["lerp"]  # the model is the lerp baseline
         rl = ev["mpjpe_root_relative_m"][f"given_{g}"]
@@ -195,7 +203,7 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     clips, _ = E.load_clips(synth, "test", 2, 16, 196, 0)
     lerps = []
     for ci, c in enumerate(clips):
-        for g in (1, 2, 4):
+        for g in (1, 2, 4, 8):
             f = E.given_frames(len(c.joints), g, 0, ci)
             lerps.append(E.lerp_baseline(len(c.joints), f, c.joints[f]))
     want = E.foot_skating(lerps)
@@ -208,18 +216,60 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     tc = ev["text_control"]
     assert tc["walk_vs_wave"]["walk_mean"] == 0.0 and tc["walk_vs_wave"]["holds"] is False
     assert tc["raise_left"]["left_mean"] == tc["raise_left"]["right_mean"]
-    # generation calls: 2 clips x 3 given counts x 2 K, then 2 seeds x 4 prompts; K=1 and K=3 share seeds
-    assert len(m.calls) == 2 * 3 * 2 + 2 * 4
-    run = m.calls[:12]
+    # generation calls: 2 clips x 4 given counts x 2 K, then 2 seeds x 4 prompts, then 2 walk prompts x 2
+    # seeds (text-only); K=1 and K=3 share seeds
+    assert len(m.calls) == 2 * 4 * 2 + 2 * 4 + 2 * 2
+    run = m.calls[:16]
     assert [c[3] for c in run[:2]] == [1, 3] and run[0][6] == run[1][6] and run[0][2] == run[1][2]
-    ctrl = m.calls[12:]
+    ctrl = m.calls[16:24]
     assert {c[0] for c in ctrl} == set(E.CONTROL_PROMPTS.values())
     assert all(c[1] == 48 and c[2] == [0] and c[3] == 3 for c in ctrl)
     assert len({c[6] for c in ctrl[:4]}) == 1  # the prompts of one seed share the noise seed
+    # motion quality: the model is lerp, so its rows are lerp's; real takes recomputed here
+    q = ev["quality"]
+    for g in (1, 2, 4, 8):
+        r = q["rows"][f"given_{g}"]
+        for f in ("root_accel_mps2", "joint_accel_mps2", "bone_variation_pct", "lowest_foot_m"):
+            assert r["pmg_k1"][f] == r["pmg_k3"][f] == r["lerp"][f]
+        assert r["pmg_k1"]["keyframe_error_max_m"] == 0.0 and r["hold"]["keyframe_error_max_m"] == 0.0
+        assert r["pmg_k1"]["mpjpe_m"] == ev["mpjpe_m"][f"given_{g}"]["pmg_k1"]
+    assert r["lerp"]["motions"] == 2
+    assert q["all_given"]["lerp"]["motions"] == 8
+    reals = [c.joints for c in clips]
+    assert q["real"]["root_accel_mps2"] == pytest.approx(E.root_acceleration(reals), abs=1e-4)
+    assert q["real"]["bone_variation_pct"] == pytest.approx(100 * E.bone_variation(reals), abs=1e-4)
+    assert q["real"]["lowest_foot_m"] == pytest.approx(E.mean_lowest_foot(reals), abs=1e-4)
+    # with one given frame lerp holds the pose: no acceleration
+    assert q["rows"]["given_1"]["lerp"]["root_accel_mps2"] == 0.0
+    # text-only travel: the stub walks 1 m/s along +Z, so 40 frames -> 2 m, path 2 m
+    tt = ev["text_travel"]
+    assert tt["prompts"][0] == E.WALK_PROMPT and len(tt["prompts"]) == 2
+    assert tt["prompts"][1].startswith("a person walks")
+    w = tt["runs"][E.WALK_PROMPT]
+    assert w["travel_m"] == [2.0, 2.0] and w["path_mean_m"] == pytest.approx(2.0)
+    assert w["root_accel_mps2"] == pytest.approx(0.0, abs=1e-3)
+    travel_calls = m.calls[24:]
+    assert all(c[1] == 41 and c[2] == [] and c[3] == 3 for c in travel_calls)
+    # done when: computed from the figures
+    dw = {c["criterion"]: c for c in ev["done_when"]}
+    assert len(dw) == 8
+    kf = next(c for c in ev["done_when"] if c["criterion"].startswith("keyframes met"))
+    assert kf["holds"] is True
+    tr = next(c for c in ev["done_when"] if "travels" in c["criterion"])
+    assert tr["holds"] is False and tr["values"]["seeds_in_range"] == 0  # 2 m < 3 m
+    mj = next(c for c in ev["done_when"] if "2 given frames" in c["criterion"])
+    assert mj["holds"] is True  # the model is lerp: equal counts as <=
+    tc = next(c for c in ev["done_when"] if c["criterion"].startswith("text control"))
+    assert tc["holds"] is False  # a held pose raises no hand and walks nowhere
+    assert ev["figure"] is None  # no figure asked for
     json.dumps(ev, allow_nan=False)
     page = E.render_results(ev)
-    for h in ("## 1. Keyframe error", "## 2.", "## 3. Foot skating", "## 4. Text control", "## Reproduce"):
+    for h in ("## Done when (issue 9)", "## 1. Keyframe error", "## 2.", "## 3. Foot skating", "## 4. Text control",
+              "## 5. Motion quality", "## 6. Text-only travel", "## Reproduce"):
         assert h in page
+    assert page.index("## Done when") < page.index("## 1. Keyframe error")
+    assert "## 7. Picture" not in page
+    assert "| 8 | PMG K=3 |" in page and "| - | **real takes** |" in page
 
 
 # --------------------------------------------------------------------------------------------
@@ -232,7 +282,8 @@ def test_script_end_to_end_on_the_tiny_bundle(synth, tmp_path, capsys):
     shutil.copytree(TINY, bundle)
     results, js = tmp_path / "results.md", tmp_path / "ev.json"
     rc = E.main(["--bundle", str(bundle), "--data", str(synth), "--clips", "2", "--control-seeds", "1",
-                 "--control-frames", "40", "--steps", "3", "--threads", "1", "--write-manifest",
+                 "--control-frames", "40", "--steps", "3", "--threads", "1", "--travel-seeds", "2",
+                 "--travel-frames", "40", "--travel-prompts", "2", "--figure-clips", "2", "--write-manifest",
                  "--results", str(results), "--json", str(js), "--quiet"])
     assert rc == 0
     assert "pmg-eval: pmg-tiny-random" in capsys.readouterr().out
@@ -240,11 +291,12 @@ def test_script_end_to_end_on_the_tiny_bundle(synth, tmp_path, capsys):
     b = load_bundle(bundle)  # the rewritten manifest is valid and its hashes still match
     assert b.manifest["evaluation"] == ev
     assert set(ev) >= {"format", "date", "command", "model", "data", "settings", "keyframe_error_m", "mpjpe_m",
-                       "mpjpe_root_relative_m",                       "transition_m", "foot_skating", "text_control", "runtime"}
+                       "mpjpe_root_relative_m", "transition_m", "foot_skating", "text_control", "runtime",
+                       "quality", "text_travel", "figure", "done_when"}
     assert ev["model"]["model_id"] == "pmg-tiny-random" and ev["model"]["source"] == "bundle"
     assert ev["settings"]["steps"] == 3 and ev["settings"]["stages"] == [1, 3]
     assert ev["command"].startswith("pmg-eval --bundle")
-    assert set(ev["mpjpe_m"]) == {"given_1", "given_2", "given_4"}
+    assert set(ev["mpjpe_m"]) == {"given_1", "given_2", "given_4", "given_8"}
     for r in ev["mpjpe_m"].values():
         assert set(r) == {"frames", "hold", "lerp", "pmg_k1", "pmg_k3"}
         assert all(v >= 0 for k, v in r.items())
@@ -253,8 +305,29 @@ def test_script_end_to_end_on_the_tiny_bundle(synth, tmp_path, capsys):
     assert set(ev["foot_skating"]) == {"real", "pmg_k1", "pmg_k3"}
     assert ev["text_control"]["keyframe_error"]["max"] < 1e-4
     assert isinstance(ev["text_control"]["walk_vs_wave"]["holds"], bool)
+    q = ev["quality"]
+    assert set(q["rows"]) == {"given_1", "given_2", "given_4", "given_8"}
+    for row in q["rows"].values():
+        assert set(row) == {"hold", "lerp", "pmg_k1", "pmg_k3"}
+        for k in ("pmg_k1", "pmg_k3"):
+            r = row[k]
+            assert r["keyframe_error_max_m"] < 1e-4 and r["root_accel_mps2"] >= 0 and r["bone_variation_pct"] >= 0
+    assert q["real"]["motions"] == 2
+    tt = ev["text_travel"]
+    assert tt["frames"] == 40 and tt["seeds"] == 2 and tt["prompts"][0] == E.WALK_PROMPT
+    assert all(len(r["travel_m"]) == 2 and len(r["path_m"]) == 2 for r in tt["runs"].values())
+    assert all(r["path_m"][i] >= r["travel_m"][i] - 1e-3 for r in tt["runs"].values() for i in range(2))
+    assert [type(c["holds"]) for c in ev["done_when"]] == [bool] * 8
+    # the picture, next to the results page by default
+    png = tmp_path / "results-motion.png"
+    assert ev["figure"]["path"] == str(png) and len(ev["figure"]["clips"]) == 2
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 10_000
     page = results.read_text()
     assert "pmg-tiny-random" in page and ev["command"] in page and ev["date"] in page
+    for h in ("## Done when (issue 9)", "## 5. Motion quality", "## 6. Text-only travel", "## 7. Picture",
+              "](results-motion.png)", "| all | PMG K=1 |", "| - | **real takes** |",
+              f"| \"{E.WALK_PROMPT}\" |", "root acc.", "bone var. (%)", "lowest foot (m)"):
+        assert h in page, h
     # the committed bundle is untouched
     assert "evaluation" not in json.loads((TINY / "manifest.json").read_text())
 
@@ -265,11 +338,13 @@ def test_script_on_a_checkpoint(synth, tmp_path):
     ck = build_checkpoint(tmp_path / "checkpoint.pt")
     js = tmp_path / "ev.json"
     rc = E.main(["--checkpoint", str(ck), "--data", str(synth), "--clips", "1", "--stages", "2",
-                 "--steps", "2", "--control-seeds", "1", "--control-frames", "40", "--json", str(js), "--quiet"])
+                 "--steps", "2", "--control-seeds", "1", "--control-frames", "40", "--travel-seeds", "1",
+                 "--travel-prompts", "1", "--travel-frames", "40", "--json", str(js), "--quiet"])
     assert rc == 0
     ev = json.loads(js.read_text())
     assert ev["model"]["source"] == "checkpoint" and ev["model"]["training_steps"] == 0
     assert ev["settings"]["stages"] == [2] and set(ev["mpjpe_m"]["given_1"]) == {"frames", "hold", "lerp", "pmg_k2"}
+    assert ev["figure"] is None and set(ev["quality"]["all_given"]) == {"hold", "lerp", "pmg_k2"}
     assert ev["keyframe_error_m"]["pmg_k2"]["max"] < 1e-4
 
 
