@@ -24,6 +24,7 @@ from pmg import motion as M
 from pmg.bundle import load_bundle
 from pmg.config import load_config
 from pmg.export import export_bundle
+from pmg.output import output
 from pmg.train import train
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -120,24 +121,32 @@ def test_model_endpoint_describes_the_exported_bundle(server, exported):
     assert body["model_id"] == manifest["model_id"]
 
 
-def test_generated_motion_decodes_the_same_in_python(server, exported):
-    """The service's features, decoded by pmg.motion and moved back by the canonical
-    transform of the keyframes, give the service's world joints; keyframes come back
-    where they were given."""
-    b = load_bundle(exported)
+def _keyframed_request(**extra) -> tuple[dict, np.ndarray, np.ndarray]:
     kinds = sorted(D.SYNTH_MOTIONS)
     p0, p1 = _world_pose(kinds[0], 1), _world_pose(kinds[-1], 2)
     keyframes = [{"frame": 4, "joints": p0.tolist()}, {"frame": 30, "joints": p1.tolist()}]
     req = {"text": "a person walks forward", "frames": 40, "keyframes": keyframes, "stages": 3, "steps": 5,
-           "seed": 11, "formats": ["joints", "features"]}
+           "seed": 11, "formats": ["joints", "features"], **extra}
+    return req, p0, p1
+
+
+def test_generated_motion_decodes_the_same_in_python(server, exported):
+    """The service's features, run through pmg.output (decoding anchored to the
+    keyframes, rigid skeleton, foot lock, placement by the keyframes' canonical
+    transform), give the service's world joints; keyframes come back where they were
+    given."""
+    b = load_bundle(exported)
+    req, p0, p1 = _keyframed_request()
     status, body = _call(server + "/v1/generate", req)
     assert status == 200, body
     sample = body["samples"][0]
     joints = np.asarray(sample["joints"], dtype=np.float64)
     feats = np.asarray(sample["features"], dtype=np.float64)
     assert joints.shape == (40, 22, 3) and feats.shape == (40, 267)
+    assert "rotations" not in sample
     transform = M.canonical_transform([p0, p1])
-    decoded = transform.invert(M.pmg_to_joints(feats.astype(np.float32)))
+    given = np.isin(np.arange(40), [4, 30])
+    decoded = output(feats.astype(np.float32), given, transform).joints
     np.testing.assert_allclose(decoded, joints, atol=1e-4)
     np.testing.assert_allclose(joints[4], p0, atol=1e-4)
     np.testing.assert_allclose(joints[30], p1, atol=1e-4)
@@ -165,3 +174,35 @@ def test_same_seed_same_motion_and_bad_input_is_named(server):
     assert s3 == 200 and b3["samples"][0]["joints"] != b1["samples"][0]["joints"]
     status, err = _call(server + "/v1/generate", {**req, "frames": 100000})
     assert status == 400 and err["field"] == "frames"
+
+
+def test_rotations_and_foot_lock_off_match_python(server):
+    """`formats: ["rotations"]` returns pmg.output's rotations and `foot_lock: false`
+    its unlocked joints; keyframes are met either way."""
+    req, p0, p1 = _keyframed_request(formats=["joints", "features", "rotations"], foot_lock=False)
+    status, body = _call(server + "/v1/generate", req)
+    assert status == 200, body
+    sample = body["samples"][0]
+    rot = np.asarray(sample["rotations"], dtype=np.float64)
+    assert rot.shape == (40, 22, 4)
+    np.testing.assert_allclose(np.linalg.norm(rot, axis=-1), 1.0, atol=1e-5)
+    feats = np.asarray(sample["features"], dtype=np.float32)
+    given = np.isin(np.arange(40), [4, 30])
+    ref = output(feats, given, M.canonical_transform([p0, p1]), foot_lock=False)
+    np.testing.assert_allclose(np.asarray(sample["joints"]), ref.joints, atol=1e-4)
+    np.testing.assert_allclose(rot, ref.rotations, atol=1e-4)
+    assert all(k["max_joint_error"] < 1e-4 for k in sample["keyframes"])
+    only = {**req, "formats": ["rotations"]}
+    status, body = _call(server + "/v1/generate", only)
+    assert status == 200, body
+    assert "joints" not in body["samples"][0]
+    np.testing.assert_allclose(np.asarray(body["samples"][0]["rotations"]), rot, atol=1e-6)
+
+
+def test_a_foot_lock_that_is_not_a_boolean_is_named(server):
+    """A wrong type is a schema error (422, as for every field), naming `foot_lock`."""
+    req, _, _ = _keyframed_request()
+    status, err = _call(server + "/v1/generate", {**req, "foot_lock": "yes"})
+    assert status == 422, err
+    assert err["type"] == "schema_mismatch" and err["field"] == "foot_lock"
+    assert "boolean" in err["error"]

@@ -17,7 +17,7 @@ use serde::Deserialize;
 use serde_json::Value;
 use sha2::{Digest, Sha256};
 
-use crate::backend::{self, Graph};
+use crate::graph::{self, Graph};
 use crate::motion::{Normalizer, FEATURE_DIM, JOINTS};
 use crate::unipc;
 
@@ -680,13 +680,13 @@ impl Bundle {
         })?;
 
         if opts.check_graphs {
-            let env = backend::ort_environment(opts.ort_dylib.as_deref())
+            let env = graph::ort_environment(opts.ort_dylib.as_deref())
                 .map_err(|e| BundleError::new("onnxruntime", e.to_string()))?;
             let dims = bundle.graph_dims();
             for g in Graph::ALL {
                 let e = bundle.manifest.graphs.get(g);
                 for rel in std::iter::once(&e.file).chain(e.int8.iter()) {
-                    backend::check_graph_file(env, g, &bundle.dir.join(rel), &dims)
+                    graph::check_graph_file(env, g, &bundle.dir.join(rel), &dims)
                         .map_err(|problem| BundleError::new(rel.as_str(), problem))?;
                 }
             }
@@ -699,8 +699,8 @@ impl Bundle {
     }
 
     /// The static dims the graphs must agree with.
-    pub fn graph_dims(&self) -> backend::GraphDims {
-        backend::GraphDims {
+    pub fn graph_dims(&self) -> graph::GraphDims {
+        graph::GraphDims {
             text_dim: self.manifest.text_encoder.dim,
             d_model: self.manifest.model.d_model,
         }

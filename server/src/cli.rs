@@ -159,6 +159,13 @@ pub struct GenerateArgs {
     /// Also return the per-frame features (JSON output only).
     #[arg(long, env = "PMG_FEATURES")]
     pub features: bool,
+    /// Also return the per-joint rotations (JSON output only; docs/motion.md, "Rotations").
+    #[arg(long, env = "PMG_ROTATIONS")]
+    pub rotations: bool,
+    /// Leave the feet as the model places them (the request's `foot_lock: false`); by
+    /// default a planted foot is pinned so it does not slide.
+    #[arg(long, env = "PMG_NO_FOOT_LOCK")]
+    pub no_foot_lock: bool,
     /// Output file: `.npy` writes joints as f32 [T, 22, 3] ([S, T, 22, 3] for
     /// several samples); anything else the response JSON of POST /v1/generate.
     #[arg(long, env = "PMG_OUT")]
@@ -402,11 +409,8 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
         ("guidance", args.guidance.map(Into::into)),
         ("seed", args.seed.map(Into::into)),
         ("samples", args.samples.map(Into::into)),
-        (
-            "formats",
-            args.features
-                .then(|| serde_json::json!(["joints", "features"])),
-        ),
+        ("formats", formats(args.features, args.rotations)),
+        ("foot_lock", args.no_foot_lock.then_some(false.into())),
     ];
     for (name, value) in fields {
         if let Some(value) = value {
@@ -448,6 +452,19 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
     Ok(())
 }
 
+/// The request's `formats` for the output flags: joints, plus what they add (none: the
+/// default, joints only).
+fn formats(features: bool, rotations: bool) -> Option<serde_json::Value> {
+    let extra: Vec<&str> = [(features, "features"), (rotations, "rotations")]
+        .into_iter()
+        .filter_map(|(on, name)| on.then_some(name))
+        .collect();
+    (!extra.is_empty()).then(|| {
+        let all: Vec<&str> = std::iter::once("joints").chain(extra).collect();
+        serde_json::json!(all)
+    })
+}
+
 /// Reads a keyframes file: a JSON array, or an object with a "keyframes" array.
 fn read_keyframes(path: &Path) -> Result<serde_json::Value, CliError> {
     let text = std::fs::read(path).map_err(|e| {
@@ -477,7 +494,7 @@ fn read_keyframes(path: &Path) -> Result<serde_json::Value, CliError> {
     }
 }
 
-fn write_npy(path: &Path, result: &crate::job::GenerateResult) -> Result<(), String> {
+fn write_npy(path: &Path, result: &crate::request::GenerateResult) -> Result<(), String> {
     use ndarray_npy::WriteNpyExt;
     let samples = result.samples.len();
     let frames = result.samples.first().map_or(0, |s| s.joints.len());

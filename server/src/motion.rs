@@ -1,5 +1,7 @@
 //! Motion numbers (docs/contract.md section 1): the 267-dim PMG frame, keyframe
-//! encoding, normalization, given-frame masking, and joints from features.
+//! encoding, normalization, given-frame masking, and a given frame's joints from its
+//! absolute channels (the inverse of the encoding). Generated frames are turned into
+//! joints by the output stages (`decode`, `skeleton`, `footlock`, `output`).
 //!
 //! Users work in their own world coordinates; the model works in a canonical frame
 //! (the earliest keyframe's root at the XZ origin, facing +Z), as its training clips
@@ -11,7 +13,7 @@
 //! with `R_y(phi) = [[c,0,s],[0,1,0],[-s,0,c]]`. The math runs in f64 and is stored
 //! as f32, like the arrays the graphs take.
 
-use crate::job::{Keyframe, Pose};
+use crate::request::{Keyframe, Pose};
 
 /// Dims of one PMG frame: `[yaw, root x, y, z]` + the 263 HumanML3D dims.
 pub const FEATURE_DIM: usize = 267;
@@ -66,7 +68,8 @@ const FACE: [usize; 4] = [2, 1, 17, 16];
 /// Below this horizontal length of `across` a pose has no facing (as in `pmg.motion`).
 const FACING_EPS: f64 = 1e-9;
 
-fn across_xz(p: &[[f64; 3]; JOINTS]) -> (f64, f64) {
+/// `across = (r_hip - l_hip) + (r_shoulder - l_shoulder)` on XZ: the facing's basis.
+pub(crate) fn across_xz(p: &[[f64; 3]; JOINTS]) -> (f64, f64) {
     let [rh, lh, rs, ls] = FACE;
     let ax = (p[rh][0] - p[lh][0]) + (p[rs][0] - p[ls][0]);
     let az = (p[rh][2] - p[lh][2]) + (p[rs][2] - p[ls][2]);
@@ -309,7 +312,8 @@ pub fn encode_keyframes(
     }
 }
 
-/// Canonical-space joints of one raw (de-normalized) 267 frame (contract section 1).
+/// Canonical-space joints of one raw (de-normalized) 267 frame from its absolute
+/// channels (yaw, root, ric; contract section 1): exact for a given frame.
 pub fn joints_from_raw(f: &[f32]) -> [[f64; 3]; JOINTS] {
     let phi = f[0] as f64;
     let (rx, ry, rz) = (f[1] as f64, f[2] as f64, f[3] as f64);
@@ -323,34 +327,6 @@ pub fn joints_from_raw(f: &[f32]) -> [[f64; 3]; JOINTS] {
         *o = [p[0] + rx, p[1], p[2] + rz];
     }
     out
-}
-
-/// World-space pose of one raw (de-normalized) frame.
-pub fn world_pose_from_raw(f: &[f32], canonical: &Canonical) -> Pose {
-    let c = joints_from_raw(f);
-    let mut out = [[0.0f32; 3]; JOINTS];
-    for (o, p) in out.iter_mut().zip(c.iter()) {
-        let w = canonical.to_world(*p);
-        *o = [w[0] as f32, w[1] as f32, w[2] as f32];
-    }
-    out
-}
-
-/// World-space pose of one normalized frame.
-pub fn world_pose_from_normalized(f: &[f32], norm: &Normalizer, canonical: &Canonical) -> Pose {
-    world_pose_from_raw(&denormalized(f, norm), canonical)
-}
-
-/// Canonical-space joints of one normalized frame.
-pub fn joints_from_normalized(f: &[f32], norm: &Normalizer) -> [[f64; 3]; JOINTS] {
-    joints_from_raw(&denormalized(f, norm))
-}
-
-fn denormalized(f: &[f32], norm: &Normalizer) -> [f32; FEATURE_DIM] {
-    let mut raw = [0.0f32; FEATURE_DIM];
-    raw.copy_from_slice(&f[..FEATURE_DIM]);
-    norm.denormalize(&mut raw);
-    raw
 }
 
 /// Largest joint distance (metres) between two poses.
@@ -524,8 +500,13 @@ mod tests {
         );
         let enc = encode_keyframes(&kf, 12, &norm, &[0.12, 0.05, 0.12, 0.05]);
         for k in &kf {
-            let f = &enc.given[k.frame * FEATURE_DIM..(k.frame + 1) * FEATURE_DIM];
-            let pose = world_pose_from_normalized(f, &norm, &enc.canonical);
+            let mut f = enc.given[k.frame * FEATURE_DIM..(k.frame + 1) * FEATURE_DIM].to_vec();
+            norm.denormalize(&mut f);
+            let c = joints_from_raw(&f);
+            let pose: Pose = std::array::from_fn(|j| {
+                let w = enc.canonical.to_world(c[j]);
+                [w[0] as f32, w[1] as f32, w[2] as f32]
+            });
             assert!(
                 max_joint_error(&pose, &k.joints) < 1e-5,
                 "frame {}",

@@ -15,8 +15,8 @@ use pmg_server::bundle::Bundle;
 use pmg_server::engine::{
     self, EngineConfig, EngineHandle, EngineStats, NoiseSource, SubmitError, SubmitOptions,
 };
-use pmg_server::job::{GenerateRequest, GenerateResult, JobEvent, Keyframe, Pose};
 use pmg_server::metrics::METRICS;
+use pmg_server::request::{GenerateRequest, GenerateResult, JobEvent, Keyframe, Pose};
 use tokio::sync::mpsc::error::TryRecvError;
 use tokio::sync::mpsc::Receiver;
 
@@ -67,6 +67,8 @@ fn build(bundle: &Bundle, s: &Spec) -> GenerateRequest {
         seed: s.seed,
         samples: s.samples,
         want_features: false,
+        want_rotations: false,
+        foot_lock: true,
     }
 }
 

@@ -51,6 +51,23 @@ async fn features_on_request() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn rotations_and_the_foot_lock_on_request() {
+    let mut client = common::grpc_client(server().grpc).await;
+    let mut req = grpc_request(24);
+    req.formats = vec!["rotations".into()];
+    req.foot_lock = Some(false);
+    let r = client.generate(req).await.expect("Generate").into_inner();
+    let s = &r.samples[0];
+    assert!(s.joints.is_empty(), "joints were not asked for");
+    assert_eq!(s.rotations.len(), 24 * 22 * 4);
+    for q in s.rotations.chunks_exact(4) {
+        let n = q.iter().map(|v| v * v).sum::<f32>().sqrt();
+        assert!((n - 1.0).abs() < 1e-5, "unit quaternion {q:?}");
+    }
+    assert!(s.keyframes.iter().all(|k| k.max_joint_error < 1e-4));
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn stream_sends_each_stage_then_the_unary_result() {
     let mut client = common::grpc_client(server().grpc).await;
     let mut req = grpc_request(48);
@@ -84,6 +101,12 @@ async fn stream_sends_each_stage_then_the_unary_result() {
             assert_eq!(update.stage as usize, k + 1, "in stage order");
             assert_eq!(update.frames, final_sample.stages[k].frames);
             assert_eq!(update.joints.len(), update.frames.len() * 66);
+            assert!(update.joints.iter().all(|v| v.is_finite()));
+            // the output stages run on the frames obtained so far: the last stage's
+            // update is the final motion's
+            if k + 1 < stages {
+                continue;
+            }
             for (i, &f) in update.frames.iter().enumerate() {
                 let streamed = &update.joints[i * 66..(i + 1) * 66];
                 let last = &final_sample.joints[f as usize * 66..(f as usize + 1) * 66];

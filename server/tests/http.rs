@@ -119,6 +119,49 @@ async fn samples_and_formats() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn rotations_and_the_foot_lock() {
+    let addrs = server();
+    let mut req = request(24);
+    req["formats"] = json!(["joints", "rotations"]);
+    let (status, _, locked) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{locked}");
+    let sample = &locked["samples"][0];
+    assert_eq!(count(&sample["rotations"]), 24);
+    for pose in sample["rotations"].as_array().unwrap() {
+        assert_eq!(count(pose), 22);
+        for q in pose.as_array().unwrap() {
+            let q: Vec<f64> = q
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|v| v.as_f64().unwrap())
+                .collect();
+            assert_eq!(q.len(), 4);
+            let n = q.iter().map(|v| v * v).sum::<f64>().sqrt();
+            assert!((n - 1.0).abs() < 1e-5, "unit quaternion {q:?}");
+        }
+    }
+    req["foot_lock"] = json!(false);
+    let (status, _, unlocked) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{unlocked}");
+    for body in [&locked, &unlocked] {
+        assert!(body["samples"][0]["keyframes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["max_joint_error"].as_f64().unwrap() < 1e-4));
+    }
+    req["foot_lock"] = json!(true);
+    let (status, _, again) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK);
+    assert_eq!(
+        without_timings(again),
+        without_timings(locked),
+        "foot_lock: true is the default"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn a_missing_seed_is_chosen_and_reported() {
     let mut req = request(20);
     req.as_object_mut().unwrap().remove("seed");
@@ -197,7 +240,11 @@ async fn sse_streams_stages_then_the_unary_result() {
             assert_eq!(event["stage"], k as u64 + 1, "stages in order");
             assert_eq!(event["frames"], final_stages[k]["frames"]);
             assert_eq!(count(&event["joints"]), count(&event["frames"]));
-            // A stage's frames are final once produced.
+            // The output stages run on the frames obtained so far: the last stage's
+            // event is the final motion's.
+            if k + 1 < stage_count {
+                continue;
+            }
             for (i, frame) in event["frames"].as_array().unwrap().iter().enumerate() {
                 let f = frame.as_u64().unwrap() as usize;
                 assert_close(
@@ -318,7 +365,8 @@ async fn openapi_documents_what_the_server_accepts() {
     let mut full = request(30);
     full["guidance"] = json!(2.5);
     full["samples"] = json!(1);
-    full["formats"] = json!(["joints", "features"]);
+    full["formats"] = json!(["joints", "features", "rotations"]);
+    full["foot_lock"] = json!(false);
     let documented: Vec<&String> = req["properties"].as_object().unwrap().keys().collect();
     let sent: Vec<&String> = full.as_object().unwrap().keys().collect();
     let (mut d, mut s) = (documented.clone(), sent.clone());

@@ -1,7 +1,10 @@
 //! The Rust engine vs the Python reference sampler on the tiny bundle's golden cases
-//! (models/bundles/tiny/golden, docs/contract.md section 5), plus the engine's own
-//! invariants: a batched job equals its solo run, a seed means one motion, samples use
-//! seed + j, keyframes come back where they were given, cancellation and backpressure.
+//! (models/bundles/tiny/golden, docs/contract.md sections 5 and 7): the output stages
+//! on their own (the golden features to joints with and without the foot lock,
+//! rotations, each stage event's joints) and the whole engine with the golden noise;
+//! plus the engine's own invariants: a batched job equals its solo run, a seed means
+//! one motion, samples use seed + j, keyframes come back where they were given,
+//! cancellation and backpressure.
 //!
 //! ONNX Runtime is found through `ORT_DYLIB_PATH` (the PyPI wheel's
 //! `onnxruntime/capi/libonnxruntime.so.*`), else the repository's
@@ -15,9 +18,11 @@ use ndarray_npy::read_npy;
 use pmg_server::backend::{Backend, BackendConfig};
 use pmg_server::bundle::{Bundle, LoadOptions};
 use pmg_server::engine::{self, Engine, EngineConfig, NoiseSource, SubmitError};
-use pmg_server::job::{GenerateRequest, JobEvent, Keyframe, Pose};
-use pmg_server::motion::{self, FEATURE_DIM};
+use pmg_server::motion;
+use pmg_server::output;
 use pmg_server::partition::Partition;
+use pmg_server::request::Rotations;
+use pmg_server::request::{GenerateRequest, JobEvent, Keyframe, Pose};
 use serde_json::Value;
 
 mod common;
@@ -140,6 +145,8 @@ fn request(bundle: &Bundle, c: &Case) -> GenerateRequest {
         seed: 0,
         samples: 1,
         want_features: true,
+        want_rotations: false,
+        foot_lock: true,
     }
 }
 
@@ -161,10 +168,122 @@ fn flat_joints(j: &[Pose]) -> Vec<f32> {
     j.iter().flat_map(|p| p.iter().flatten().copied()).collect()
 }
 
+fn flat_rotations(r: &[Rotations]) -> Vec<f32> {
+    r.iter().flat_map(|p| p.iter().flatten().copied()).collect()
+}
+
+/// Where the output stages of a case differ from the reference's, at most.
+#[derive(Debug, Default, Clone, Copy)]
+struct OutputErrors {
+    joints: f64,
+    unlocked: f64,
+    rotations: f64,
+    stage_joints: f64,
+}
+
+impl OutputErrors {
+    fn max(self, o: OutputErrors) -> OutputErrors {
+        OutputErrors {
+            joints: self.joints.max(o.joints),
+            unlocked: self.unlocked.max(o.unlocked),
+            rotations: self.rotations.max(o.rotations),
+            stage_joints: self.stage_joints.max(o.stage_joints),
+        }
+    }
+
+    fn assert_within(&self, tol: f64, what: &str) {
+        for (name, e) in [
+            ("joints", self.joints),
+            ("joints_unlocked", self.unlocked),
+            ("rotations", self.rotations),
+            ("stage_joints", self.stage_joints),
+        ] {
+            assert!(e <= tol, "{what}: {name} off by {e:e} (> {tol:e})");
+        }
+    }
+}
+
+fn golden_stage_of_frame(c: &Case) -> Vec<usize> {
+    golden_i64(c.files["stage_of_frame"].as_str().unwrap())
+        .iter()
+        .map(|&s| s as usize)
+        .collect()
+}
+
+/// `stage_joints[k - 1]`: the golden joints stage k's event carries, `[G_k * 66]`.
+fn golden_stage_joints(c: &Case) -> Vec<Vec<f32>> {
+    c.files["stage_joints"]
+        .as_array()
+        .expect("stage_joints files")
+        .iter()
+        .map(|f| golden_f32(f.as_str().unwrap()).as_slice().unwrap().to_vec())
+        .collect()
+}
+
+/// The output stages on a case's golden (normalized) final features against the
+/// reference's joints, unlocked joints, rotations and stage joints.
+fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
+    let f = |k: &str| c.files[k].as_str().unwrap().to_string();
+    let mut raw = golden_f32(&f("features")).as_slice().unwrap().to_vec();
+    bundle.normalizer.denormalize(&mut raw);
+    let sof = golden_stage_of_frame(c);
+    let given: Vec<bool> = sof.iter().map(|&s| s == 0).collect();
+    let all = vec![true; sof.len()];
+    let enc = motion::encode_keyframes(
+        &c.keyframes,
+        c.frames,
+        &bundle.normalizer,
+        &bundle.manifest.keyframe.contact_height,
+    );
+    let t = &enc.canonical;
+    let locked = output::output(&raw, &given, &all, t, true, None);
+    let unlocked = output::output(&raw, &given, &all, t, false, None);
+    let mut e = OutputErrors {
+        joints: max_abs(
+            &flat_joints(&locked.joints),
+            golden_f32(&f("joints")).as_slice().unwrap(),
+        ),
+        unlocked: max_abs(
+            &flat_joints(&unlocked.joints),
+            golden_f32(&f("joints_unlocked")).as_slice().unwrap(),
+        ),
+        rotations: max_abs(
+            &flat_rotations(&locked.rotations),
+            golden_f32(&f("rotations")).as_slice().unwrap(),
+        ),
+        stage_joints: 0.0,
+    };
+    for (k, want) in golden_stage_joints(c).iter().enumerate() {
+        let known: Vec<bool> = sof.iter().map(|&s| s <= k + 1).collect();
+        let out = output::output(&raw, &given, &known, t, true, Some(locked.placement));
+        let frames: Vec<Pose> = (0..sof.len())
+            .filter(|&fr| sof[fr] == k + 1)
+            .map(|fr| out.joints[fr])
+            .collect();
+        e.stage_joints = e.stage_joints.max(max_abs(&flat_joints(&frames), want));
+    }
+    for kf in &c.keyframes {
+        let err = motion::max_joint_error(&locked.joints[kf.frame], &kf.joints);
+        assert!(
+            err <= 1e-4,
+            "{}: keyframe {} off by {err} m",
+            c.name,
+            kf.frame
+        );
+    }
+    e
+}
+
+/// Joints and rotations of the engine end to end vs the reference (docs/contract.md
+/// section 5: Rust vs Python <= 1e-4 on joints).
+const JOINTS_TOL: f64 = 1e-4;
+
 #[test]
 fn engine_matches_the_python_reference_on_golden_cases() {
     let (bundle, mut backend) = load();
-    let mut worst = [0.0f64; 6]; // token features, given, stage x0, features, joints, keyframe error
+    // token features, given, stage x0, features, joints, keyframe error, rotations,
+    // stage joints, unlocked joints
+    let mut worst = [0.0f64; 9];
     for c in cases() {
         let f = |k: &str| c.files[k].as_str().unwrap().to_string();
         let n = c.name.as_str();
@@ -226,7 +345,8 @@ fn engine_matches_the_python_reference_on_golden_cases() {
         assert_eq!(part.stage_of_frame, want_sof, "{n}: stage_of_frame");
 
         // the whole engine loop with the reference noise
-        let req = request(&bundle, &c);
+        let mut req = request(&bundle, &c);
+        req.want_rotations = true;
         let out = engine::run_single_traced(&mut backend, &bundle, &req, given_noise(&c))
             .expect("engine run");
         assert_eq!(out.trace.stage_of_frame, want_sof);
@@ -250,7 +370,27 @@ fn engine_matches_the_python_reference_on_golden_cases() {
         let s = &out.result.samples[0];
         let e = max_abs(&flat_joints(&s.joints), joints.as_slice().unwrap());
         worst[4] = worst[4].max(e);
-        assert!(e <= 1e-3, "{n}: world joints: {e:e}");
+        assert!(e <= JOINTS_TOL, "{n}: world joints: {e:e}");
+        let rotations = golden_f32(&f("rotations"));
+        let got = s.rotations.as_ref().expect("rotations asked for");
+        assert_eq!(got.len(), c.frames);
+        let e = max_abs(&flat_rotations(got), rotations.as_slice().unwrap());
+        worst[6] = worst[6].max(e);
+        assert!(e <= JOINTS_TOL, "{n}: rotations: {e:e}");
+
+        // foot lock off
+        let mut off = request(&bundle, &c);
+        off.foot_lock = false;
+        let unlocked = engine::run_single(&mut backend, &bundle, &off, given_noise(&c))
+            .expect("engine run, foot lock off");
+        let want = golden_f32(&f("joints_unlocked"));
+        let e = max_abs(
+            &flat_joints(&unlocked.samples[0].joints),
+            want.as_slice().unwrap(),
+        );
+        worst[8] = worst[8].max(e);
+        assert!(e <= JOINTS_TOL, "{n}: joints with the foot lock off: {e:e}");
+        assert!(unlocked.samples[0].rotations.is_none(), "only when asked");
 
         // returned features are the de-normalized final motion
         let raw = s.features.as_ref().expect("features asked for");
@@ -270,7 +410,9 @@ fn engine_matches_the_python_reference_on_golden_cases() {
             );
         }
 
-        // one Stage event per stage, then Done; their joints are the final ones
+        // one Stage event per stage, then Done; each carries the reference's stage
+        // joints, and the last stage's are the final ones
+        let golden_stages = golden_stage_joints(&c);
         let stages: Vec<_> = out
             .events
             .iter()
@@ -286,25 +428,27 @@ fn engine_matches_the_python_reference_on_golden_cases() {
             assert_eq!(u.stages, part.n_stages());
             assert_eq!(u.frames, part.stages[k]);
             assert_eq!(s.stage_frames[k], part.stages[k]);
-            for (fi, &fr) in u.frames.iter().enumerate() {
-                assert_eq!(
-                    u.joints[fi],
-                    s.joints[fr],
-                    "{n}: stage {} frame {fr}",
-                    k + 1
-                );
+            let e = max_abs(&flat_joints(&u.joints), &golden_stages[k]);
+            worst[7] = worst[7].max(e);
+            assert!(e <= JOINTS_TOL, "{n}: stage {} joints: {e:e}", k + 1);
+            if k + 1 == part.n_stages() {
+                for (fi, &fr) in u.frames.iter().enumerate() {
+                    assert_eq!(u.joints[fi], s.joints[fr], "{n}: last stage, frame {fr}");
+                }
             }
         }
     }
     println!(
-        "parity max |rust - python|: token features {:e}, given {:e}, stage x0 {:e}, features {:e}, joints {:e}; max keyframe error {:e} m",
-        worst[0], worst[1], worst[2], worst[3], worst[4], worst[5]
+        "parity max |rust - python|: token features {:e}, given {:e}, stage x0 {:e}, features {:e}, joints {:e}, rotations {:e}, stage joints {:e}, joints unlocked {:e}; max keyframe error {:e} m",
+        worst[0], worst[1], worst[2], worst[3], worst[4], worst[6], worst[7], worst[8], worst[5]
     );
 }
 
 #[test]
-fn golden_joints_are_the_features_decoded() {
-    // features -> joints (contract section 1) on the reference's own final features
+fn output_stages_match_the_python_reference_on_golden_features() {
+    // contract section 7 on the reference's own final features: decode, rigid skeleton,
+    // foot lock (on and off), given frames exact, placement, rotations; each stage
+    // event's joints on the frames of stages <= k
     let bundle = Bundle::load_with(
         &bundle_dir(),
         &LoadOptions {
@@ -313,35 +457,13 @@ fn golden_joints_are_the_features_decoded() {
         },
     )
     .unwrap();
-    let mut worst = 0.0f64;
+    let mut worst = OutputErrors::default();
     for c in cases() {
-        let f = |k: &str| c.files[k].as_str().unwrap().to_string();
-        let feats = golden_f32(&f("features"));
-        let joints = golden_f32(&f("joints"));
-        let enc = motion::encode_keyframes(
-            &c.keyframes,
-            c.frames,
-            &bundle.normalizer,
-            &bundle.manifest.keyframe.contact_height,
-        );
-        let frames = feats.as_slice().unwrap();
-        // contract section 1: the keyframes' transform back to the world, or with no
-        // keyframes frame 0 placed at the origin facing +Z
-        let first = motion::joints_from_normalized(&frames[..FEATURE_DIM], &bundle.normalizer);
-        let place = enc.canonical.placement(!c.keyframes.is_empty(), &first);
-        let got: Vec<f32> = frames
-            .chunks_exact(FEATURE_DIM)
-            .flat_map(|fr| {
-                motion::world_pose_from_normalized(fr, &bundle.normalizer, &place)
-                    .into_iter()
-                    .flatten()
-            })
-            .collect();
-        let e = max_abs(&got, joints.as_slice().unwrap());
+        let e = output_errors(&bundle, &c);
+        e.assert_within(1e-4, &c.name);
         worst = worst.max(e);
-        assert!(e <= 1e-4, "{}: features -> joints: {e:e}", c.name);
     }
-    println!("features -> joints max error {worst:e}");
+    println!("output stages on golden features, max |rust - python|: {worst:?}");
 }
 
 #[test]
@@ -390,6 +512,8 @@ fn seeded(
         seed,
         samples,
         want_features: false,
+        want_rotations: false,
+        foot_lock: true,
     }
 }
 

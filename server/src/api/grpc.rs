@@ -8,7 +8,7 @@ use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
 use super::validate::{GenerateBody, KeyframeBody, JOINTS};
 use super::AppState;
-use crate::job::{GenerateResult, Pose, StageUpdate};
+use crate::request::{GenerateResult, Pose, StageUpdate};
 use futures::Stream;
 use std::pin::Pin;
 use std::sync::Arc;
@@ -245,6 +245,7 @@ pub fn body_from_proto(request: proto::GenerateRequest) -> Result<GenerateBody, 
         samples: request.samples.map(i64::from),
         // proto3 cannot tell an empty list from an absent one: both mean the default.
         formats: (!request.formats.is_empty()).then_some(request.formats),
+        foot_lock: request.foot_lock,
     })
 }
 
@@ -302,6 +303,13 @@ pub fn response_proto(result: GenerateResult, job: &Submitted) -> proto::Generat
                     .collect(),
                 features: s.features.into_iter().flatten().flatten().collect(),
                 feature_dim: feature_dim as u32,
+                rotations: s
+                    .rotations
+                    .into_iter()
+                    .flatten()
+                    .flatten()
+                    .flatten()
+                    .collect(),
             }
         })
         .collect();
@@ -358,6 +366,13 @@ mod tests {
         assert_eq!(kf.joints.len(), 22);
         assert_eq!(kf.joints[1], vec![3.0, 4.0, 5.0]);
         assert_eq!(body.formats, None);
+        assert_eq!(body.foot_lock, None, "absent: the default (on)");
+        let off = body_from_proto(proto::GenerateRequest {
+            foot_lock: Some(false),
+            ..Default::default()
+        })
+        .unwrap();
+        assert_eq!(off.foot_lock, Some(false));
 
         let short = proto::GenerateRequest {
             keyframes: vec![proto::Keyframe {

@@ -358,6 +358,7 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "guidance": m.defaults.guidance,
             "samples": 1,
             "formats": ["joints"],
+            "foot_lock": validate::DEFAULT_FOOT_LOCK,
         },
         "limits": {
             "frames": {"min": m.motion.min_frames, "max": m.motion.max_frames},

@@ -4,7 +4,8 @@
 
 use super::error::ERROR_KINDS;
 use super::validate::{
-    FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE, MAX_JOINT_SPREAD, SAMPLES, STAGES, STEPS,
+    DEFAULT_FOOT_LOCK, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE, MAX_JOINT_SPREAD, SAMPLES,
+    STAGES, STEPS,
 };
 use super::ApiConfig;
 use crate::bundle::Bundle;
@@ -189,7 +190,11 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         "type": ["array", "null"], "minItems": 1, "uniqueItems": true,
                         "items": {"type": "string", "enum": FORMATS},
                         "default": ["joints"],
-                        "description": "Outputs per sample: `joints` (world-space positions) and/or `features` (the model's de-normalized per-frame features)."
+                        "description": "Outputs per sample: `joints` (world-space positions), `features` (the model's de-normalized per-frame features) and/or `rotations` (per-joint unit quaternions, see Rotations)."
+                    },
+                    "foot_lock": {
+                        "type": ["boolean", "null"], "default": DEFAULT_FOOT_LOCK,
+                        "description": "Pin a foot while the model's foot-contact channels say it is planted, so it does not slide (two-bone leg IK, blended in and out over 3 frames; keyframes are never moved). Absent or null means true."
                     }
                 }
             }));
@@ -247,9 +252,26 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     "features": {
                         "type": "array", "items": number_array(feature_dim),
                         "description": format!("One {feature_dim}-value feature row per frame; present when `formats` includes `features`.")
+                    },
+                    "rotations": {
+                        "type": "array", "items": {"$ref": "#/components/schemas/Rotations"},
+                        "description": "One Rotations per frame; present when `formats` includes `rotations`."
                     }
                 }
             }));
+    schemas.insert(
+        "Rotations".into(),
+        json!({
+            "type": "array", "minItems": JOINTS, "maxItems": JOINTS,
+            "items": number_array(4),
+            "description": format!(
+                "{JOINTS} unit quaternions (w, x, y, z) rotating column vectors. Joint 0 is the root's global rotation, \
+                 a yaw about +Y taking +Z to the body's forward; joint j >= 1 is the rotation q_j local to its parent's \
+                 bone: G_j = G_parent(j) q_j and p_j = p_parent(j) + G_j (REST_j * length_j), REST_j HumanML3D's unit \
+                 rest direction of the bone (docs/motion.md, \"Rotations\")."
+            )
+        }),
+    );
     schemas.insert(
         "StageFrames".into(),
         json!({
@@ -322,7 +344,8 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         "type": "object",
                         "properties": {
                             "stages": {"type": "integer"}, "steps": {"type": "integer"}, "guidance": {"type": "number"},
-                            "samples": {"type": "integer"}, "formats": {"type": "array", "items": {"type": "string"}}
+                            "samples": {"type": "integer"}, "formats": {"type": "array", "items": {"type": "string"}},
+                            "foot_lock": {"type": "boolean"}
                         }
                     },
                     "limits": {

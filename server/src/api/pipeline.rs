@@ -5,7 +5,7 @@
 use super::error::ApiError;
 use super::validate::{self, GenerateBody, Limits};
 use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
-use crate::job::{GenerateResult, JobEvent, StageUpdate};
+use crate::request::{GenerateResult, JobEvent, StageUpdate};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;

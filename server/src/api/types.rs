@@ -1,7 +1,7 @@
 //! The JSON response shapes of `POST /v1/generate` (and of `pmg generate
 //! --out FILE.json`), built from the engine's `GenerateResult`.
 
-use crate::job::{GenerateResult, Pose, StageUpdate};
+use crate::request::{GenerateResult, Pose, Rotations, StageUpdate};
 use serde::Serialize;
 
 #[derive(Debug, Clone, Serialize)]
@@ -25,6 +25,10 @@ pub struct SampleResponse {
     /// `[frames][feature_dim]`, de-normalized; present when "features" was asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub features: Option<Vec<Vec<f32>>>,
+    /// `[frames][22][4]` unit quaternions (w, x, y, z), docs/motion.md "Rotations";
+    /// present when "rotations" was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub rotations: Option<Vec<Rotations>>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -100,6 +104,7 @@ impl GenerateResponse {
                     })
                     .collect(),
                 features: s.features,
+                rotations: s.rotations,
             })
             .collect();
         let t = result.timings;

@@ -1,5 +1,5 @@
 //! Request parsing and validation: turns what a client sent (JSON over HTTP,
-//! protobuf over gRPC, flags in the CLI) into a `job::GenerateRequest` the
+//! protobuf over gRPC, flags in the CLI) into a `request::GenerateRequest` the
 //! engine can trust, or an `ApiError` naming the field and the rule.
 //!
 //! Every transport builds a `GenerateBody` and calls `validate`, so the rules
@@ -7,8 +7,8 @@
 
 use super::error::ApiError;
 use crate::bundle::{Bundle, TokenizeError};
-use crate::job::{GenerateRequest, Keyframe, Pose};
 use crate::motion;
+use crate::request::{GenerateRequest, Keyframe, Pose};
 use serde::Deserialize;
 use std::ops::RangeInclusive;
 
@@ -26,7 +26,9 @@ pub const MAX_ABS_COORDINATE: f64 = 1000.0;
 /// rejects poses that are not a body.
 pub const MAX_JOINT_SPREAD: f64 = 5.0;
 /// The output formats a request may ask for.
-pub const FORMATS: [&str; 2] = ["joints", "features"];
+pub const FORMATS: [&str; 3] = ["joints", "features", "rotations"];
+/// Whether the feet are locked when a request does not say (`foot_lock`).
+pub const DEFAULT_FOOT_LOCK: bool = true;
 
 /// The request as sent. Integers are signed and wide so that out-of-range
 /// values (a negative frame, say) get the range rule's message instead of a
@@ -50,6 +52,10 @@ pub struct GenerateBody {
     pub samples: Option<i64>,
     #[serde(default)]
     pub formats: Option<Vec<String>>,
+    /// Pin planted feet (the output's foot lock); absent or null means true. A value
+    /// that is not a boolean is a schema error naming `foot_lock`.
+    #[serde(default)]
+    pub foot_lock: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -261,7 +267,7 @@ where
             ))
         }
     };
-    let (want_joints, want_features) = formats(body.formats)?;
+    let formats = formats(body.formats)?;
 
     Ok(Validated {
         request: GenerateRequest {
@@ -274,9 +280,11 @@ where
             guidance,
             seed: body.seed.unwrap_or_else(random_seed),
             samples,
-            want_features,
+            want_features: formats.features,
+            want_rotations: formats.rotations,
+            foot_lock: body.foot_lock.unwrap_or(DEFAULT_FOOT_LOCK),
         },
-        want_joints,
+        want_joints: formats.joints,
     })
 }
 
@@ -394,26 +402,54 @@ fn pose(rows: &[Vec<f64>], field: &str) -> Result<Pose, ApiError> {
     Ok(pose)
 }
 
-/// Returns (want_joints, want_features).
-fn formats(formats: Option<Vec<String>>) -> Result<(bool, bool), ApiError> {
+/// Which outputs a request asked for.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+struct Formats {
+    joints: bool,
+    features: bool,
+    rotations: bool,
+}
+
+/// `FORMATS` as the messages list them: `"joints", "features", "rotations"`.
+fn format_list() -> String {
+    FORMATS
+        .iter()
+        .map(|f| format!("{f:?}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
+fn formats(formats: Option<Vec<String>>) -> Result<Formats, ApiError> {
+    let mut out = Formats {
+        joints: false,
+        features: false,
+        rotations: false,
+    };
     let Some(formats) = formats else {
-        return Ok((true, false));
+        out.joints = true;
+        return Ok(out);
     };
     if formats.is_empty() {
         return Err(ApiError::invalid(
             "formats",
-            "formats must list at least one of \"joints\", \"features\" (omit it for joints only)",
+            format!(
+                "formats must list at least one of {} (omit it for joints only)",
+                format_list()
+            ),
         ));
     }
-    let (mut joints, mut features) = (false, false);
     for (i, f) in formats.iter().enumerate() {
         let seen = match f.as_str() {
-            "joints" => std::mem::replace(&mut joints, true),
-            "features" => std::mem::replace(&mut features, true),
+            "joints" => std::mem::replace(&mut out.joints, true),
+            "features" => std::mem::replace(&mut out.features, true),
+            "rotations" => std::mem::replace(&mut out.rotations, true),
             other => {
                 return Err(ApiError::invalid(
                     format!("formats[{i}]"),
-                    format!("formats[{i}] must be one of \"joints\", \"features\", got {other:?}"),
+                    format!(
+                        "formats[{i}] must be one of {}, got {other:?}",
+                        format_list()
+                    ),
                 ))
             }
         };
@@ -424,7 +460,7 @@ fn formats(formats: Option<Vec<String>>) -> Result<(bool, bool), ApiError> {
             ));
         }
     }
-    Ok((joints, features))
+    Ok(out)
 }
 
 /// A seed for requests that did not give one. Not cryptographic; it only
@@ -502,7 +538,8 @@ mod tests {
         let r = v.request;
         assert_eq!((r.frames, r.stages, r.steps, r.samples), (60, 3, 10, 1));
         assert_eq!(r.guidance, 3.0);
-        assert!(v.want_joints && !r.want_features);
+        assert!(v.want_joints && !r.want_features && !r.want_rotations);
+        assert!(r.foot_lock, "feet are locked by default");
         assert_eq!(r.token_ids.len(), 5);
         assert_eq!(r.text, "a person walks");
     }
@@ -749,6 +786,29 @@ mod tests {
         rejects(f(&["joints", "joints"]), "formats[1]", "listed twice");
         let v = check(f(&["features"])).unwrap();
         assert!(!v.want_joints && v.request.want_features);
+        let v = check(f(&["rotations", "joints"])).unwrap();
+        assert!(v.want_joints && v.request.want_rotations && !v.request.want_features);
+    }
+
+    #[test]
+    fn foot_lock_is_a_boolean_defaulting_to_true() {
+        let v = check(GenerateBody {
+            foot_lock: Some(false),
+            ..body()
+        })
+        .unwrap();
+        assert!(!v.request.foot_lock);
+        let parsed = |json: &str| parse_json(json.as_bytes());
+        let on = parsed(r#"{"text": "a", "frames": 60, "foot_lock": null}"#).unwrap();
+        assert_eq!(on.foot_lock, None);
+        assert!(check(on).unwrap().request.foot_lock);
+        for bad in [r#""yes""#, "1", "[true]"] {
+            let json = format!(r#"{{"text": "a", "frames": 60, "foot_lock": {bad}}}"#);
+            let err = parsed(&json).unwrap_err();
+            assert_eq!(err.kind(), "schema_mismatch", "{bad}: {err:?}");
+            assert_eq!(err.field(), Some("foot_lock"), "{bad}: {err:?}");
+            assert!(err.to_string().contains("expected a boolean"), "{err}");
+        }
     }
 
     #[test]

@@ -10,6 +10,11 @@
 //! Samples of a job share the text, the keyframes and the partition, so they move in
 //! lockstep; each sample is an independent row (its own noise stream, cond values and
 //! sampler state).
+//!
+//! Joints leave a job through [`output`](crate::output) only: each stage event carries
+//! what the output stages make of the frames obtained so far (stages <= k), the result
+//! what they make of the whole motion. The last stage's run is the result's, so it is
+//! kept rather than computed twice.
 
 use std::sync::Arc;
 use std::time::Instant;
@@ -18,14 +23,14 @@ use tokio::sync::mpsc;
 
 use crate::backend::{DenoiseBatch, FsdBatch};
 use crate::bundle::Bundle;
-use crate::job::{
-    GenerateRequest, GenerateResult, JobEvent, KeyframeReport, Pose, SampleResult, StageUpdate,
-    Timings,
-};
 use crate::metrics::METRICS;
-use crate::motion::{self, Canonical, EncodedKeyframes, FEATURE_DIM};
+use crate::motion::{self, EncodedKeyframes, FEATURE_DIM};
 use crate::noise::{self, NoiseSource, SampleNoise};
+use crate::output::{self, Output};
 use crate::partition::Partition;
+use crate::request::{
+    GenerateRequest, GenerateResult, JobEvent, KeyframeReport, SampleResult, StageUpdate, Timings,
+};
 use crate::unipc;
 
 /// cond_kind values (docs/contract.md section 2).
@@ -131,9 +136,8 @@ struct SampleState {
     /// Frame-aware semantics of this stage `[L * d]`, cond and uncond branch.
     sem_c: Vec<f32>,
     sem_u: Vec<f32>,
-    /// Canonical -> output joints ([`Canonical::placement`]): the keyframes' transform,
-    /// or, with no keyframes, set once frame 0 is generated.
-    placement: Canonical,
+    /// The output of the whole motion, once the last stage is done.
+    output: Option<Output>,
 }
 
 pub(crate) struct Job {
@@ -267,7 +271,7 @@ impl Job {
                 cond: Vec::new(),
                 sem_c: Vec::new(),
                 sem_u: Vec::new(),
-                placement: enc.canonical,
+                output: None,
             })
             .collect();
         let trace = trace.then(|| Trace {
@@ -562,11 +566,31 @@ impl Job {
         Ok(())
     }
 
+    /// The output stages on the frames of stages `<= k` of a sample's motion so far
+    /// (`k = n_stages`: the whole motion). The placement is the keyframes' transform;
+    /// with none there is one stage, so frame 0 is known and fixes it.
+    fn output_of(&self, final_x: &[f32], k: usize) -> Output {
+        let mut raw = final_x.to_vec();
+        self.bundle.normalizer.denormalize(&mut raw);
+        let sof = &self.part.stage_of_frame;
+        let given: Vec<bool> = sof.iter().map(|&s| s == 0).collect();
+        let known: Vec<bool> = sof.iter().map(|&s| s <= k).collect();
+        output::output(
+            &raw,
+            &given,
+            &known,
+            &self.enc.canonical,
+            self.req.foot_lock,
+            None,
+        )
+    }
+
     fn finish_stage(&mut self, k: usize) -> Result<(), String> {
         let n_stages = self.part.n_stages();
         let frames = self.part.stages[k - 1].clone();
         let mut alive = true;
-        for (si, s) in self.samples.iter_mut().enumerate() {
+        for si in 0..self.samples.len() {
+            let s = &mut self.samples[si];
             for (slot, &f) in frames.iter().enumerate() {
                 s.final_x[f * FEATURE_DIM..(f + 1) * FEATURE_DIM]
                     .copy_from_slice(&s.x[slot * FEATURE_DIM..(slot + 1) * FEATURE_DIM]);
@@ -574,25 +598,11 @@ impl Job {
             if let Some(t) = &mut self.trace {
                 t.stage_x0[si].push(s.x.clone());
             }
-            let has_keyframes = !self.req.keyframes.is_empty();
-            if !has_keyframes && frames.contains(&0) {
-                // Before any joints go out: with no keyframes frame 0 is in the only stage.
-                let first = motion::joints_from_normalized(
-                    &s.final_x[..FEATURE_DIM],
-                    &self.bundle.normalizer,
-                );
-                s.placement = self.enc.canonical.placement(has_keyframes, &first);
+            let out = self.output_of(&self.samples[si].final_x, k);
+            let joints = frames.iter().map(|&f| out.joints[f]).collect();
+            if k == n_stages {
+                self.samples[si].output = Some(out);
             }
-            let joints: Vec<Pose> = frames
-                .iter()
-                .map(|&f| {
-                    motion::world_pose_from_normalized(
-                        &s.final_x[f * FEATURE_DIM..(f + 1) * FEATURE_DIM],
-                        &self.bundle.normalizer,
-                        &s.placement,
-                    )
-                })
-                .collect();
             alive &= self.sink.send(JobEvent::Stage(StageUpdate {
                 sample: si,
                 stage: k,
@@ -625,15 +635,16 @@ impl Job {
 
     /// Build and send the result.
     pub(crate) fn finish(&mut self) {
+        let n_stages = self.part.n_stages();
+        let kept: Vec<Option<Output>> = self.samples.iter_mut().map(|s| s.output.take()).collect();
         let norm = &self.bundle.normalizer;
         let mut results = Vec::with_capacity(self.samples.len());
-        for s in &self.samples {
+        for (s, out) in self.samples.iter().zip(kept) {
             let mut raw = s.final_x.clone();
             norm.denormalize(&mut raw);
-            let joints: Vec<Pose> = raw
-                .chunks_exact(FEATURE_DIM)
-                .map(|f| motion::world_pose_from_raw(f, &s.placement))
-                .collect();
+            // every frame given (no stage ran): the output stages still make the result
+            let out = out.unwrap_or_else(|| self.output_of(&s.final_x, n_stages));
+            let joints = out.joints;
             let keyframes = self
                 .req
                 .keyframes
@@ -649,6 +660,7 @@ impl Job {
                 .then(|| raw.chunks_exact(FEATURE_DIM).map(<[f32]>::to_vec).collect());
             results.push(SampleResult {
                 joints,
+                rotations: self.req.want_rotations.then_some(out.rotations),
                 stage_frames: self.part.stages.clone(),
                 keyframes,
                 features,

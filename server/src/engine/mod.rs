@@ -27,8 +27,8 @@ use tokio::sync::mpsc;
 
 use crate::backend::{Backend, BackendConfig, BackendError, Device};
 use crate::bundle::Bundle;
-use crate::job::{GenerateRequest, GenerateResult, JobEvent};
 use crate::metrics::METRICS;
+use crate::request::{GenerateRequest, GenerateResult, JobEvent};
 
 pub use crate::noise::NoiseSource;
 pub use job::{Trace, KIND_EARLIER, KIND_GIVEN, KIND_NONE, KIND_PAD};
@@ -551,6 +551,8 @@ impl EngineHandle {
                 seed: i as u64,
                 samples: 1,
                 want_features: false,
+                want_rotations: false,
+                foot_lock: true,
             };
             let (job, rx) = self.make_job(req, SubmitOptions::default())?;
             rows_per_job = job.footprint().rows;

@@ -1,9 +1,15 @@
-//! The engine's request and result types: the seam between the front ends
-//! (HTTP, gRPC, CLI) and the engine. Front ends validate before building a
-//! `GenerateRequest`; the engine trusts these values.
+//! What callers hand the engine and what they get back: the seam between the front
+//! ends (HTTP, gRPC, CLI) and the engine (`engine::job` is the engine's own state of
+//! one request). Front ends validate before building a `GenerateRequest`; the engine
+//! trusts these values.
 
 /// Joints of one pose: 22 joints (HumanML3D order), x y z in metres, +Y up.
 pub type Pose = [[f32; 3]; 22];
+
+/// Rotations of one pose: per joint a unit quaternion `(w, x, y, z)`; joint 0 the
+/// root's global yaw, every other joint local to its parent's bone (`skeleton`'s
+/// layout, docs/motion.md "Rotations").
+pub type Rotations = [[f32; 4]; 22];
 
 /// A user's given pose at a frame index (0-based), in the user's world coordinates.
 #[derive(Debug, Clone, PartialEq)]
@@ -28,9 +34,15 @@ pub struct GenerateRequest {
     pub samples: usize,
     /// Also return the 267-dim de-normalized features per frame.
     pub want_features: bool,
+    /// Also return the joint rotations per frame.
+    pub want_rotations: bool,
+    /// Pin the feet while the model's contact channels say so (the output's foot lock).
+    pub foot_lock: bool,
 }
 
-/// Frames that one stage of one sample produced, in world space.
+/// Frames that one stage of one sample produced, in world space: the output stages
+/// run on the frames obtained so far, so the final result may still move them a
+/// little (later frames refine the root path between keyframes and the foot lock).
 #[derive(Debug, Clone)]
 pub struct StageUpdate {
     pub sample: usize,
@@ -55,6 +67,8 @@ pub struct KeyframeReport {
 pub struct SampleResult {
     /// World-space joints, one pose per frame.
     pub joints: Vec<Pose>,
+    /// Joint rotations per frame, when asked for.
+    pub rotations: Option<Vec<Rotations>>,
     /// `stage_frames[k]` = the frames stage k+1 produced.
     pub stage_frames: Vec<Vec<usize>>,
     pub keyframes: Vec<KeyframeReport>,

@@ -1,0 +1,376 @@
+//! Output decoding (docs/contract.md section 7, step 1; the Python reference is
+//! `models/pmg/decode.py`): where each generated frame's root is, and its joints.
+//!
+//! The model's absolute root channels (dims 0..4: yaw, root x, y, z) exist so that
+//! given frames can say where they are; they are the worst-learned part of the output
+//! and jitter from frame to frame. The paper discards them at test time (section IV-A)
+//! and so does this module:
+//!
+//! - yaw and root XZ are integrated from the HumanML3D root angular velocity (dim 4)
+//!   and root linear velocity in the facing frame (dims 5..7), as HumanML3D does;
+//! - between two consecutive given frames the path is integrated forward from the
+//!   first and its mismatch at the second is spread linearly over the span (yaw first,
+//!   the shortest way round, then XZ with the corrected yaw), so the motion leaves one
+//!   given frame and arrives at the next exactly; before the first given frame it is
+//!   integrated backwards from it, after the last forwards;
+//! - root height is the HumanML3D root-height channel (dim 7), shifted to meet the
+//!   given frames (linear between two, fading out over [`HEIGHT_FADE`] frames beyond);
+//! - with no given frame, frame 0 is at the XZ origin with yaw 0.
+//!
+//! A given frame's velocity and height dims are not part of what it carries, so it
+//! uses those of its nearest generated neighbour (the next frame first). `known`
+//! restricts decoding to the frames obtained so far (a stage event): each maximal run
+//! of known frames is decoded on its own. Everything runs in f64 on the de-normalized
+//! f32 features.
+
+use crate::motion::{self, rot_y, FEATURE_DIM, JOINTS};
+
+/// Joint positions of one frame, f64.
+pub type Joints = [[f64; 3]; JOINTS];
+
+/// Dim of the HumanML3D root angular velocity (half the yaw change per frame).
+pub const ROOT_ROT_VEL: usize = 4;
+/// First of the two dims of the root XZ velocity in the facing frame (m/frame).
+pub const ROOT_LIN_VEL: usize = 5;
+/// Dim of the HumanML3D root height.
+pub const ROOT_HEIGHT: usize = 7;
+/// Frames over which a given frame's height mismatch fades out beyond it.
+pub const HEIGHT_FADE: f64 = 10.0;
+/// First dim of ric (joints 1..21, 3 each).
+const RIC: usize = 8;
+
+/// `a` wrapped into `[-pi, pi)` (floored modulo, as Python's `%`).
+pub fn wrap(a: f64) -> f64 {
+    use std::f64::consts::PI;
+    (a + PI).rem_euclid(2.0 * PI) - PI
+}
+
+/// Maximal runs `[start, end)` of true in `mask`.
+pub fn runs(mask: &[bool]) -> Vec<(usize, usize)> {
+    let mut out = Vec::new();
+    let mut start = None;
+    for (i, &m) in mask.iter().chain(std::iter::once(&false)).enumerate() {
+        match (m, start) {
+            (true, None) => start = Some(i),
+            (false, Some(s)) => {
+                out.push((s, i));
+                start = None;
+            }
+            _ => {}
+        }
+    }
+    out
+}
+
+/// `(vx, 0, vz) @ R_y(phi)`, XZ only.
+#[inline]
+fn step(v: [f64; 2], phi: f64) -> [f64; 2] {
+    let (s, c) = phi.sin_cos();
+    [v[0] * c - v[1] * s, v[0] * s + v[1] * c]
+}
+
+#[inline]
+fn at(raw: &[f32], t: usize, d: usize) -> f64 {
+    raw[t * FEATURE_DIM + d] as f64
+}
+
+/// The decoded root of every frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Root {
+    /// Yaw per frame (0 outside `known`).
+    pub phi: Vec<f64>,
+    /// Root position per frame: XZ integrated, Y the model's height plus `shift`
+    /// (0 outside `known`).
+    pub root: Vec<[f64; 3]>,
+    /// Height shift per frame (0 outside `known`).
+    pub shift: Vec<f64>,
+}
+
+/// The HumanML3D root channels (yaw rate w, XZ velocity v, height h) of every frame,
+/// a given frame in `[lo, hi)` taking those of its nearest generated neighbour inside
+/// the run (next first); with none, w = v = 0 and its own root height.
+fn root_channels(
+    raw: &[f32],
+    given: &[bool],
+    lo: usize,
+    hi: usize,
+) -> (Vec<f64>, Vec<[f64; 2]>, Vec<f64>) {
+    let n = given.len();
+    let mut w: Vec<f64> = (0..n).map(|t| at(raw, t, ROOT_ROT_VEL)).collect();
+    let mut v: Vec<[f64; 2]> = (0..n)
+        .map(|t| [at(raw, t, ROOT_LIN_VEL), at(raw, t, ROOT_LIN_VEL + 1)])
+        .collect();
+    let mut h: Vec<f64> = (0..n).map(|t| at(raw, t, ROOT_HEIGHT)).collect();
+    for t in lo..hi {
+        if !given[t] {
+            continue;
+        }
+        let next = (t + 1 < hi && !given[t + 1]).then_some(t + 1);
+        let prev = (t > lo && !given[t - 1]).then(|| t - 1);
+        match next.or(prev) {
+            None => {
+                w[t] = 0.0;
+                v[t] = [0.0, 0.0];
+                h[t] = at(raw, t, 2);
+            }
+            Some(s) => {
+                w[t] = w[s];
+                v[t] = v[s];
+                h[t] = h[s];
+            }
+        }
+    }
+    (w, v, h)
+}
+
+/// The decoded root of raw (de-normalized) canonical features `[n * 267]`. `given`:
+/// the given frames (their dims 0..4 are exact); `known`: the frames to decode (every
+/// given frame must be known).
+pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
+    let n = given.len();
+    assert_eq!(raw.len(), n * FEATURE_DIM, "raw features are [n * 267]");
+    assert_eq!(known.len(), n);
+    debug_assert!(
+        given.iter().zip(known).all(|(g, k)| !g || *k),
+        "every given frame must be known"
+    );
+    let mut phi = vec![0.0f64; n];
+    let mut xz = vec![[0.0f64; 2]; n];
+    let mut shift = vec![0.0f64; n];
+    let mut height = vec![0.0f64; n];
+    let forward = |phi: &mut [f64], xz: &mut [[f64; 2]], w: &[f64], v: &[[f64; 2]], t: usize| {
+        phi[t] = phi[t - 1] + 2.0 * w[t - 1];
+        let d = step(v[t - 1], phi[t]);
+        xz[t] = [xz[t - 1][0] + d[0], xz[t - 1][1] + d[1]];
+    };
+    for (lo, hi) in runs(known) {
+        let (w, v, h) = root_channels(raw, given, lo, hi);
+        height[lo..hi].copy_from_slice(&h[lo..hi]);
+        let anchors: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
+        let (Some(&a0), Some(&last)) = (anchors.first(), anchors.last()) else {
+            // text only: start at the origin, yaw 0
+            phi[lo] = 0.0;
+            xz[lo] = [0.0, 0.0];
+            for t in lo + 1..hi {
+                forward(&mut phi, &mut xz, &w, &v, t);
+            }
+            continue;
+        };
+        phi[a0] = at(raw, a0, 0);
+        xz[a0] = [at(raw, a0, 1), at(raw, a0, 3)];
+        for t in (lo..a0).rev() {
+            // backwards from the first given frame
+            phi[t] = phi[t + 1] - 2.0 * w[t];
+            let d = step(v[t], phi[t + 1]);
+            xz[t] = [xz[t + 1][0] - d[0], xz[t + 1][1] - d[1]];
+        }
+        for pair in anchors.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            let span = (b - a) as f64;
+            // yaw: integrate, then spread the mismatch (shortest way round) over a..b
+            for t in a + 1..=b {
+                phi[t] = phi[t - 1] + 2.0 * w[t - 1];
+            }
+            let e = wrap(at(raw, b, 0) - phi[b]);
+            for (i, p) in phi[a + 1..=b].iter_mut().enumerate() {
+                *p += e * (i + 1) as f64 / span;
+            }
+            // position, with the corrected yaw
+            for t in a + 1..=b {
+                let d = step(v[t - 1], phi[t]);
+                xz[t] = [xz[t - 1][0] + d[0], xz[t - 1][1] + d[1]];
+            }
+            let err = [at(raw, b, 1) - xz[b][0], at(raw, b, 3) - xz[b][1]];
+            for (i, p) in xz[a + 1..=b].iter_mut().enumerate() {
+                let f = (i + 1) as f64 / span;
+                p[0] += err[0] * f;
+                p[1] += err[1] * f;
+            }
+        }
+        for t in last + 1..hi {
+            // forwards from the last given frame
+            forward(&mut phi, &mut xz, &w, &v, t);
+        }
+        // height: the model's channel, shifted to meet the given frames
+        let d = |a: usize| at(raw, a, 2) - h[a];
+        let (d0, dl) = (d(a0), d(last));
+        for (t, s) in shift.iter_mut().enumerate().take(hi).skip(lo) {
+            if t <= a0 {
+                *s = d0 * (1.0 - (a0 - t) as f64 / HEIGHT_FADE).max(0.0);
+            } else if t >= last {
+                *s = dl * (1.0 - (t - last) as f64 / HEIGHT_FADE).max(0.0);
+            }
+        }
+        for pair in anchors.windows(2) {
+            let (a, b) = (pair[0], pair[1]);
+            let (da, db) = (d(a), d(b));
+            for (t, s) in shift.iter_mut().enumerate().take(b).skip(a + 1) {
+                *s = da + (db - da) * (t - a) as f64 / (b - a) as f64;
+            }
+        }
+    }
+    let root = (0..n)
+        .map(|t| {
+            if known[t] {
+                [xz[t][0], height[t] + shift[t], xz[t][1]]
+            } else {
+                [0.0; 3]
+            }
+        })
+        .collect();
+    for t in 0..n {
+        if !known[t] {
+            phi[t] = 0.0;
+            shift[t] = 0.0;
+        }
+    }
+    Root { phi, root, shift }
+}
+
+/// Canonical joints of every frame of raw features `[n * 267]`: joint 0 the decoded
+/// root; joint j >= 1 `ric_j @ R_y(phi) + (root.x, shift, root.z)` (ric's y is an
+/// absolute height). Given frames come back exactly as they were given (their own yaw,
+/// root and ric); frames outside `known` are 0.
+pub fn decode_joints(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Joints> {
+    let r = decode_root(raw, given, known);
+    (0..given.len())
+        .map(|t| {
+            if !known[t] {
+                return [[0.0; 3]; JOINTS];
+            }
+            if given[t] {
+                return motion::joints_from_raw(&raw[t * FEATURE_DIM..(t + 1) * FEATURE_DIM]);
+            }
+            let (phi, root, shift) = (r.phi[t], r.root[t], r.shift[t]);
+            let mut out = [[0.0; 3]; JOINTS];
+            out[0] = root;
+            for (j, o) in out.iter_mut().enumerate().skip(1) {
+                let d = RIC + 3 * (j - 1);
+                let p = rot_y([at(raw, t, d), at(raw, t, d + 1), at(raw, t, d + 2)], phi);
+                *o = [p[0] + root[0], p[1] + shift, p[2] + root[2]];
+            }
+            out
+        })
+        .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn frames(n: usize) -> Vec<f32> {
+        vec![0.0; n * FEATURE_DIM]
+    }
+
+    fn set(raw: &mut [f32], t: usize, d: usize, v: f64) {
+        raw[t * FEATURE_DIM + d] = v as f32;
+    }
+
+    #[test]
+    fn runs_of_a_mask() {
+        assert_eq!(runs(&[]), vec![]);
+        assert_eq!(runs(&[true, true, false, true]), vec![(0, 2), (3, 4)]);
+        assert_eq!(runs(&[false, true, true, true]), vec![(1, 4)]);
+    }
+
+    #[test]
+    fn wrap_is_the_floored_modulo() {
+        use std::f64::consts::PI;
+        assert!((wrap(3.0 * PI / 2.0) + PI / 2.0).abs() < 1e-12);
+        assert!((wrap(-3.0 * PI / 2.0) - PI / 2.0).abs() < 1e-12);
+        assert!((wrap(0.3) - 0.3).abs() < 1e-15);
+        assert!((wrap(PI) + PI).abs() < 1e-12, "pi maps to -pi");
+    }
+
+    #[test]
+    fn constant_velocity_integrates_to_a_straight_line_from_the_origin() {
+        let n = 10;
+        let mut raw = frames(n);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_LIN_VEL + 1, 0.05); // 5 cm/frame forward (+Z)
+            set(&mut raw, t, ROOT_HEIGHT, 0.9);
+            set(&mut raw, t, 0, 1.3); // absolute channels: never read
+            set(&mut raw, t, 1, 7.0);
+        }
+        let r = decode_root(&raw, &[false; 10], &[true; 10]);
+        for t in 0..n {
+            assert!(r.phi[t].abs() < 1e-12);
+            let want = [0.0, 0.9, 0.05 * t as f64];
+            for (i, w) in want.iter().enumerate() {
+                assert!((r.root[t][i] - w).abs() < 1e-6, "{t}: {:?}", r.root[t]);
+            }
+        }
+    }
+
+    #[test]
+    fn a_constant_turn_rate_gives_a_yaw_ramp() {
+        let n = 5;
+        let mut raw = frames(n);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_ROT_VEL, 0.1);
+        }
+        let r = decode_root(&raw, &[false; 5], &[true; 5]);
+        for t in 0..n {
+            assert!((r.phi[t] - 0.2 * t as f64).abs() < 1e-6);
+        }
+    }
+
+    #[test]
+    fn anchoring_meets_both_given_frames() {
+        let n = 12;
+        let mut raw = frames(n);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_ROT_VEL, 0.03);
+            set(&mut raw, t, ROOT_LIN_VEL, 0.02);
+            set(&mut raw, t, ROOT_LIN_VEL + 1, 0.04);
+            set(&mut raw, t, ROOT_HEIGHT, 0.85);
+        }
+        let mut given = vec![false; n];
+        for (t, yaw, x, y, z) in [(2, 0.5, 1.0, 0.95, -1.0), (9, -2.9, 0.2, 0.8, 0.3)] {
+            given[t] = true;
+            set(&mut raw, t, 0, yaw);
+            set(&mut raw, t, 1, x);
+            set(&mut raw, t, 2, y);
+            set(&mut raw, t, 3, z);
+        }
+        let r = decode_root(&raw, &given, &[true; 12]);
+        for (t, yaw, x, y, z) in [(2, 0.5, 1.0, 0.95, -1.0), (9, -2.9, 0.2, 0.8, 0.3)] {
+            assert!(wrap(r.phi[t] - yaw).abs() < 1e-6, "{t}: yaw {}", r.phi[t]);
+            let want = [x, y, z];
+            for (i, w) in want.iter().enumerate() {
+                assert!((r.root[t][i] - w).abs() < 1e-6, "{t}: {:?}", r.root[t]);
+            }
+        }
+        // the yaw goes the short way round: from 0.5 to -2.9 is +2.88 rad, not -3.4
+        assert!(r.phi[9] > r.phi[2]);
+        // the height fades from the given frames' mismatch back to the model's channel
+        assert!((r.root[0][1] - (0.85 + 0.1 * 0.8)).abs() < 1e-6);
+        assert!((r.root[11][1] - (0.85 - 0.05 * 0.8)).abs() < 1e-6);
+        // before the first and after the last given frame: integrated from it
+        let d = step([0.02, 0.04], r.phi[10]);
+        assert!((r.root[10][0] - (0.2 + d[0])).abs() < 1e-6);
+    }
+
+    #[test]
+    fn given_frames_decode_exactly_and_unknown_frames_are_zero() {
+        let n = 6;
+        let mut raw = frames(n);
+        let mut given = vec![false; n];
+        given[1] = true;
+        set(&mut raw, 1, 0, std::f64::consts::FRAC_PI_2);
+        set(&mut raw, 1, 1, 1.0);
+        set(&mut raw, 1, 2, 0.9);
+        set(&mut raw, 1, 3, 2.0);
+        set(&mut raw, 1, RIC + 1, 1.0);
+        set(&mut raw, 1, RIC + 2, 1.0); // joint 1: ric (0,1,1) -> (-1,1,0) + root xz
+        let known = [true, true, true, false, true, true];
+        let j = decode_joints(&raw, &given, &known);
+        assert_eq!(j[1][0], [1.0, 0.9f32 as f64, 2.0]);
+        assert!((j[1][1][0] - 0.0).abs() < 1e-6 && (j[1][1][2] - 2.0).abs() < 1e-6);
+        assert!((j[1][1][1] - 1.0).abs() < 1e-6);
+        assert_eq!(j[3], [[0.0; 3]; JOINTS]);
+        // the run 4..6 has no given frame: it starts at the origin
+        assert_eq!(j[4][0][0], 0.0);
+        assert_eq!(j[4][0][2], 0.0);
+    }
+}

@@ -1,0 +1,266 @@
+//! Foot locking (docs/contract.md section 7, step 3; the Python reference is
+//! `models/pmg/footlock.py`): a foot the model says is in contact stays where it was
+//! planted.
+//!
+//! The model's foot-contact channels (dims 263..267: left ankle, left foot, right
+//! ankle, right foot; 1 = contact) mark when a joint is on the floor, yet the positions
+//! it outputs still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
+//! contact spans are the runs of frames whose channel is > [`CONTACT_ON`]; each span
+//! pins the joint's XZ at its position at the span's first given frame (so a keyframe
+//! never moves), else at its mean over the span; the pin's weight is 1 inside a span
+//! and falls linearly to 0 over [`BLEND`] frames on either side, and is 0 at every
+//! given frame. An ankle that is not pinned follows its pinned ball of the foot and
+//! the other way round, so the foot moves as one. Two-bone IK then puts the ankle on
+//! its target with the hip fixed and thigh and shin lengths kept, the knee in the
+//! plane of hip, target and the old knee; the foot bone points at its target with its
+//! length kept. Heights are left as they are, bones stay rigid, and frames where
+//! neither joint of a foot is pinned are not touched. The request field `foot_lock`
+//! (default true) turns this stage off.
+
+use crate::decode::{runs, Joints};
+use crate::skeleton::{add, dot, norm, scale, sub, Lengths};
+
+/// Frames over which a lock blends in before a span and out after it.
+pub const BLEND: usize = 3;
+/// A contact channel above this is contact.
+pub const CONTACT_ON: f64 = 0.5;
+/// An ankle target is kept within this share of thigh + shin.
+pub const REACH: f64 = 1.0 - 1e-6;
+/// Per leg: hip, knee, ankle, foot, and the contact columns (of the 4) of ankle and foot.
+pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
+    [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
+
+/// `(weight, XZ displacement)` per frame for one joint's track `p` and its contact
+/// channel: the pins before the ankle/foot coupling.
+pub fn lock_targets(p: &[[f64; 3]], contact: &[f64], given: &[bool]) -> (Vec<f64>, Vec<[f64; 2]>) {
+    let n = p.len();
+    let mut w = vec![0.0f64; n];
+    let mut pin = vec![[0.0f64; 2]; n];
+    let mut dist = vec![usize::MAX; n]; // distance (frames) to the span that set w
+    let on: Vec<bool> = contact.iter().map(|&c| c > CONTACT_ON).collect();
+    for (lo, hi) in runs(&on) {
+        let target = match (lo..hi).find(|&t| given[t]) {
+            Some(g) => [p[g][0], p[g][2]],
+            None => {
+                let (sx, sz) = p[lo..hi]
+                    .iter()
+                    .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
+                let k = (hi - lo) as f64;
+                [sx / k, sz / k]
+            }
+        };
+        for t in lo.saturating_sub(BLEND)..(hi + BLEND).min(n) {
+            let d = if t < lo {
+                lo - t
+            } else if t < hi {
+                0
+            } else {
+                t - hi + 1
+            };
+            if d < dist[t] {
+                dist[t] = d;
+                w[t] = 1.0 - d as f64 / (BLEND + 1) as f64;
+                pin[t] = target;
+            }
+        }
+    }
+    let disp = (0..n)
+        .map(|t| {
+            if given[t] {
+                w[t] = 0.0;
+            }
+            if w[t] == 0.0 {
+                [0.0, 0.0]
+            } else {
+                [w[t] * (pin[t][0] - p[t][0]), w[t] * (pin[t][1] - p[t][2])]
+            }
+        })
+        .collect();
+    (w, disp)
+}
+
+/// `(knee, ankle)` with `|knee - hip| = l1`, `|ankle - knee| = l2`, the ankle at
+/// `target` (or as near as the leg reaches) and the knee in the plane of hip, target
+/// and the old knee.
+pub fn two_bone_ik(
+    hip: [f64; 3],
+    knee: [f64; 3],
+    target: [f64; 3],
+    l1: f64,
+    l2: f64,
+) -> ([f64; 3], [f64; 3]) {
+    let v = sub(target, hip);
+    let d = norm(v);
+    if d < 1e-9 {
+        return (knee, target);
+    }
+    let u = scale(v, 1.0 / d);
+    let (lo, hi) = ((l1 - l2).abs() * (1.0 + 1e-6) + 1e-9, (l1 + l2) * REACH);
+    let d = d.max(lo).min(hi);
+    let off_line = |r: [f64; 3]| sub(r, scale(u, dot(r, u)));
+    let mut kp = off_line(sub(knee, hip)); // the old knee, off the hip-target line
+    let mut nk = norm(kp);
+    if nk < 1e-9 {
+        // knee on the line: bend towards +Z by default
+        let r = if u[2].abs() < 0.9 {
+            [0.0, 0.0, 1.0]
+        } else {
+            [1.0, 0.0, 0.0]
+        };
+        kp = off_line(r);
+        nk = norm(kp);
+    }
+    let kp = scale(kp, 1.0 / nk);
+    let a = (l1 * l1 - l2 * l2 + d * d) / (2.0 * d);
+    let h = (l1 * l1 - a * a).max(0.0).sqrt();
+    (
+        add(add(hip, scale(u, a)), scale(kp, h)),
+        add(hip, scale(u, d)),
+    )
+}
+
+/// Joints with the feet locked (module doc). `contact[t]`: the 4 raw contact channels
+/// of frame t; `lengths[t]`: its bone lengths.
+pub fn lock_feet(
+    joints: &[Joints],
+    contact: &[[f64; 4]],
+    given: &[bool],
+    lengths: &[Lengths],
+) -> Vec<Joints> {
+    let mut out = joints.to_vec();
+    for (hip, knee, ankle, foot, ca, cf) in LEGS {
+        let track = |j: usize, out: &[Joints]| out.iter().map(|p| p[j]).collect::<Vec<_>>();
+        let channel = |c: usize| contact.iter().map(|k| k[c]).collect::<Vec<_>>();
+        let (wa, da) = lock_targets(&track(ankle, &out), &channel(ca), given);
+        let (wf, df) = lock_targets(&track(foot, &out), &channel(cf), given);
+        for (t, p) in out.iter_mut().enumerate() {
+            if wa[t] <= 0.0 && wf[t] <= 0.0 {
+                continue;
+            }
+            let mut ta = p[ankle];
+            let mut tf = p[foot];
+            for (i, c) in [(0usize, 0usize), (1, 2)] {
+                ta[c] += da[t][i] + (1.0 - wa[t]) * df[t][i];
+                tf[c] += df[t][i] + (1.0 - wf[t]) * da[t][i];
+            }
+            let l = &lengths[t];
+            let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
+            let mut f = sub(tf, a);
+            if norm(f) < 1e-9 {
+                f = sub(p[foot], p[ankle]);
+            }
+            p[knee] = k;
+            p[ankle] = a;
+            p[foot] = add(a, scale(f, l[foot] / norm(f)));
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::skeleton::tests::rigid_pose;
+    use crate::skeleton::{
+        bone_lengths, forward_kinematics, inverse_kinematics, PARENTS, REFERENCE_BONE_LENGTHS,
+    };
+
+    /// The test pose of the skeleton tests, its left knee bent 0.6 rad (the leg can reach).
+    fn bent_pose(at: [f64; 3]) -> Joints {
+        let mut q = inverse_kinematics(&rigid_pose(0.0, at));
+        let about_x = |a: f64| [(0.5 * a).cos(), (0.5 * a).sin(), 0.0, 0.0];
+        q[4] = about_x(-0.3);
+        q[7] = about_x(0.6);
+        forward_kinematics(&q, at, &REFERENCE_BONE_LENGTHS)
+    }
+
+    #[test]
+    fn two_bone_ik_keeps_the_bones_and_reaches_a_reachable_target() {
+        let hip = [0.1, 0.9, 0.0];
+        let knee = [0.1, 0.5, 0.05];
+        let (l1, l2) = (0.4, 0.42);
+        for target in [[0.2, 0.15, 0.2], [0.0, 0.4, -0.1], [0.1, 0.2, 0.0]] {
+            let (k, a) = two_bone_ik(hip, knee, target, l1, l2);
+            assert!((norm(sub(k, hip)) - l1).abs() < 1e-9);
+            assert!((norm(sub(a, k)) - l2).abs() < 1e-9);
+            assert!(norm(sub(a, target)) < 1e-9, "reached {target:?}");
+            // the knee stays on the old knee's side of the hip-target line
+            assert!(dot(sub(k, hip), [0.0, 0.0, 1.0]) > -1e-9 || target[2] < 0.0);
+        }
+        // out of reach: straight towards it, as far as the leg goes
+        let far = [0.1, -1.0, 0.0];
+        let (k, a) = two_bone_ik(hip, knee, far, l1, l2);
+        assert!((norm(sub(k, hip)) - l1).abs() < 1e-9);
+        assert!((norm(sub(a, k)) - l2).abs() < 1e-9);
+        assert!((norm(sub(a, hip)) - (l1 + l2) * REACH).abs() < 1e-9);
+    }
+
+    #[test]
+    fn spans_pin_blend_and_skip_given_frames() {
+        let n = 12;
+        let p: Vec<[f64; 3]> = (0..n).map(|t| [0.1 * t as f64, 0.05, 0.0]).collect();
+        let mut contact = vec![0.0; n];
+        contact[4..7].fill(1.0);
+        let mut given = vec![false; n];
+        let (w, d) = lock_targets(&p, &contact, &given);
+        assert_eq!(&w[4..7], &[1.0, 1.0, 1.0]);
+        assert_eq!(w[3], 0.75);
+        assert_eq!(w[7], 0.75);
+        assert_eq!(w[1], 0.25);
+        assert_eq!(w[0], 0.0);
+        assert_eq!(w[10], 0.0);
+        // pinned at the span's mean x = 0.5
+        assert!((p[4][0] + d[4][0] - 0.5).abs() < 1e-12);
+        assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
+        // a given frame inside the span: the pin is there, and it does not move
+        given[5] = true;
+        let (w, d) = lock_targets(&p, &contact, &given);
+        assert_eq!(w[5], 0.0);
+        assert_eq!(d[5], [0.0, 0.0]);
+        assert!((p[4][0] + d[4][0] - 0.5).abs() < 1e-12);
+        assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
+    }
+
+    #[test]
+    fn a_planted_foot_stops_sliding_and_given_frames_never_move() {
+        let n = 10;
+        let lens = vec![REFERENCE_BONE_LENGTHS; n];
+        // a pose sliding 2 cm/frame along X
+        let joints: Vec<Joints> = (0..n)
+            .map(|t| bent_pose([0.02 * t as f64, 0.95, 0.0]))
+            .collect();
+        let mut contact = vec![[0.0; 4]; n];
+        for c in contact.iter_mut().take(8).skip(2) {
+            *c = [1.0, 1.0, 0.0, 0.0]; // left ankle and foot planted on frames 2..8
+        }
+        let mut given = vec![false; n];
+        given[0] = true;
+        given[4] = true;
+        let out = lock_feet(&joints, &contact, &given, &lens);
+        assert_eq!(out[0], joints[0], "a given frame is never moved");
+        assert_eq!(out[4], joints[4], "a given frame is never moved");
+        // pinned at the given frame 4's ankle on the other span frames
+        for t in [2, 3, 5, 6, 7] {
+            for j in [7usize, 10] {
+                let (a, b) = (out[t][j], joints[4][j]);
+                assert!(
+                    (a[0] - b[0]).abs() < 1e-6 && (a[2] - b[2]).abs() < 1e-6,
+                    "{t} {j}"
+                );
+            }
+            // bones kept
+            let l = bone_lengths(&out[t]);
+            for j in [4usize, 7, 10] {
+                assert!((l[j] - REFERENCE_BONE_LENGTHS[j]).abs() < 1e-9, "{t} {j}");
+            }
+            // the right leg and the rest of the body untouched
+            for j in (0..22).filter(|j| ![4usize, 7, 10].contains(j)) {
+                assert_eq!(out[t][j], joints[t][j]);
+            }
+            assert_eq!(PARENTS[10], 7);
+        }
+        // no contact anywhere: nothing moves
+        let none = lock_feet(&joints, &vec![[0.0; 4]; n], &given, &lens);
+        assert_eq!(none, joints);
+    }
+}
