@@ -63,11 +63,17 @@ class TrainConfig:
     ema_every: int = 10  # EMA update every this many steps
     ema_start: int = 1000  # until this step the EMA is a copy
     seed: int = 1
-    precision: str = "bf16"  # fp32 | bf16 | fp16 (autocast on CUDA only; CPU is always fp32)
+    # fp32 | bf16 | fp16: autocast of the forward passes (training and the pseudo-frame EMA
+    # pass); fp32 master weights, optimizer and loss. CUDA: bf16 or fp16 (fp16 with a
+    # GradScaler); CPU: bf16 (torch.autocast("cpu")), fp16 runs fp32 there.
+    precision: str = "bf16"
     num_workers: int = 0
     log_every: int = 10
     ckpt_every: int = 1000
     cache_text: bool = True  # cache frozen-encoder features per caption
+    # Rows sorted by length and run in this many pieces, each padded to its own longest
+    # (Trainer.length_chunks); the same loss and gradient, less padding. 1: one piece.
+    length_chunks: int = 1
 
 
 @dataclass

@@ -327,6 +327,11 @@ class MotionDataset(torch.utils.data.Dataset):
             raise DatasetError(f"{self.root / (split + '.txt')}: no sample passes the length filter")
         self._rng: np.random.Generator | None = None
         self._rng_key: object = None
+        # per sample, its frames' normalized keyframe encoding in the given dims
+        # (float32 [len, 71]), computed on first use: every step of it is per frame, so a
+        # crop's rows equal the crop's own encoding bit for bit (tests/test_train_state.py)
+        self._given_mask = M.given_mask()
+        self._given_cache: dict[int, np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.samples)
@@ -348,6 +353,20 @@ class MotionDataset(torch.utils.data.Dataset):
         """Raw (not normalized) 267 features of a whole sample, uncropped."""
         return sample_raw267(self.samples[index], self._clips)
 
+    def _given_dims(self, index: int) -> np.ndarray:
+        g = self._given_cache.get(index)
+        if g is None:
+            raw = self.raw267(index)
+            enc = (M.keyframe_raw267(M.pmg_to_joints(raw), self.contact_height) - self.mean) / self.std
+            g = self._given_cache[index] = np.ascontiguousarray(enc[:, self._given_mask], dtype=np.float32)
+        return g
+
+    def warm(self) -> None:
+        """Compute every sample's cached keyframe encoding now (pmg-train does, before
+        step 1, so that the steps of the first epoch cost what later ones do)."""
+        for i in range(len(self.samples)):
+            self._given_dims(i)
+
     def __getitem__(self, index: int) -> dict:
         s = self.samples[index]
         rng = self._generator(index)
@@ -365,7 +384,9 @@ class MotionDataset(torch.utils.data.Dataset):
         # Every frame encoded as a keyframe would be (from its joints, as the service
         # encodes a user's pose), normalized and masked: training takes its given
         # frames from here so train and serve see the same given-frame values.
-        given = M.mask_given((M.keyframe_raw267(M.pmg_to_joints(crop), self.contact_height) - self.mean) / self.std)
+        # (= mask_given((keyframe_raw267(pmg_to_joints(crop)) - mean) / std), cached.)
+        given = np.zeros((m, M.PMG_DIM), dtype=np.float32)
+        given[:, self._given_mask] = self._given_dims(index)[start:start + m]
         return {
             "motion": torch.from_numpy(x.astype(np.float32)),
             "given": torch.from_numpy(given.astype(np.float32)),

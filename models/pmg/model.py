@@ -39,6 +39,9 @@ class ModelConfig:
     heads: int = 8
     ffn: int = 2048
     dropout: float = 0.1
+    # dropout on the attention probabilities (training only); None = `dropout`. Its masks
+    # cost a quarter of a CPU training step (docs/training.md, "Speed").
+    attn_dropout: float | None = None
     max_position: int = 256  # frames 0..max_position-1 (sinusoidal rows 1..max_position)
     fusion_reduction: int = 4  # fusion hidden width = d_model / fusion_reduction
     time_dim: int = 256  # sinusoidal width of the timestep before its MLP
@@ -56,6 +59,10 @@ class ModelConfig:
 
     def to_dict(self) -> dict:
         return asdict(self)
+
+    @property
+    def attention_dropout(self) -> float:
+        return self.dropout if self.attn_dropout is None else float(self.attn_dropout)
 
 
 def sinusoid_table(n: int, dim: int) -> torch.Tensor:
@@ -84,6 +91,7 @@ class Attention(nn.Module):
     def __init__(self, d: int, heads: int, dropout: float):
         super().__init__()
         assert d % heads == 0, "d_model must be divisible by heads"
+        # dropout: on the attention probabilities, in training
         self.heads, self.dropout = heads, dropout
         self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
 
@@ -97,7 +105,9 @@ class Attention(nn.Module):
         q, k, v = split(self.q(x)), split(self.k(mem)), split(self.v(mem))
         scores = q @ k.transpose(-1, -2) * (1.0 / math.sqrt(d // h))
         scores = scores.masked_fill(~mem_valid[:, None, None, :], float("-inf"))
-        attn = F.dropout(torch.softmax(scores, dim=-1), self.dropout, self.training)
+        attn = torch.softmax(scores, dim=-1)
+        if self.training and self.dropout > 0:
+            attn = F.dropout(attn, self.dropout, True)
         y = (attn @ v).transpose(1, 2).reshape(B, Lq, d)
         return self.o(y)
 
@@ -141,8 +151,8 @@ class FSDBlock(nn.Module):
     def __init__(self, c: ModelConfig):
         super().__init__()
         d = c.d_model
-        self.self_attn = Attention(d, c.heads, c.dropout)
-        self.frame_attn = Attention(d, c.heads, c.dropout)
+        self.self_attn = Attention(d, c.heads, c.attention_dropout)
+        self.frame_attn = Attention(d, c.heads, c.attention_dropout)
         self.ff = FeedForward(d, c.ffn, c.dropout)
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop = nn.Dropout(c.dropout)
@@ -159,9 +169,9 @@ class TGBlock(nn.Module):
     def __init__(self, c: ModelConfig):
         super().__init__()
         d = c.d_model
-        self.self_attn = Attention(d, c.heads, c.dropout)
-        self.frame_attn = Attention(d, c.heads, c.dropout)
-        self.text_attn = Attention(d, c.heads, c.dropout)
+        self.self_attn = Attention(d, c.heads, c.attention_dropout)
+        self.frame_attn = Attention(d, c.heads, c.attention_dropout)
+        self.text_attn = Attention(d, c.heads, c.attention_dropout)
         self.fuse1 = nn.Linear(d, d // c.fusion_reduction)
         self.fuse2 = nn.Linear(d // c.fusion_reduction, 1)
         self.ff = FeedForward(d, c.ffn, c.dropout)

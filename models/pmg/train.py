@@ -1,7 +1,7 @@
 """PMG training (paper Algorithm 1, with the official code's choices; docs/training.md).
 
     pmg-train --config models/configs/small.toml --data DATA_DIR --out RUN_DIR [--steps N]
-              [--device cpu|cuda] [--resume] [--batch-size N] [--quiet]
+              [--device cpu|cuda] [--resume] [--state PATH] [--batch-size N] [--quiet]
     torchrun --nproc_per_node 2 -m pmg.train --config ... (DDP)
 
 Per sample of a batch: n_f ~ U{1..N_f} given frames at random positions (none with
@@ -17,6 +17,10 @@ checkpoint.pt = {"format": "pmg-checkpoint/1", "config": full config dict, "mode
 "ema" (state dicts), "optimizer", "scaler", "step", "epoch", "batch_in_epoch", "rng",
 "counters", "normalization": {"mean", "std"}, "provenance"}; load it with
 load_checkpoint(path) -> (config, model with the EMA weights).
+
+--state PATH: with every checkpoint also one compact resume state (compact_state,
+"pmg-state/1": the checkpoint with fp16 AdamW moments, plus the log), overwritten in
+place; `--resume --state PATH` continues from it where RUN_DIR does not exist.
 """
 
 from __future__ import annotations
@@ -47,6 +51,8 @@ from pmg.slots import build_cond, build_targets, cond_slots, gather_slots, scatt
 
 CHECKPOINT = "checkpoint.pt"
 LOG = "log.jsonl"
+STATE_FORMAT = "pmg-state/1"
+STATE_MAX_BYTES = 60_000_000  # a --state file is meant to live in the repository
 
 
 # ---------------------------------------------------------------------------------------------
@@ -143,6 +149,20 @@ class TextFeatures:
         f, v = self.encoder.encode(texts)
         return f.float(), v
 
+    def warm(self, texts) -> int:
+        """Encode (and cache) every caption of `texts` now, each alone as __call__ would,
+        so that the steps of the first epochs do not pay for the encoder. Returns the
+        number of captions newly encoded. No-op without the cache."""
+        if not self.use_cache:
+            return 0
+        n = 0
+        for t in dict.fromkeys(self._fit(t) for t in texts):
+            if t not in self.cache:
+                f, v = self._encode([t])
+                self.cache[t] = f[0, : int(v[0].sum())].cpu()
+                n += 1
+        return n
+
     def __call__(self, texts: list[str]) -> tuple[torch.Tensor, torch.Tensor]:
         texts = [self._fit(t) for t in texts]
         if not self.use_cache:
@@ -219,15 +239,15 @@ def canonicalize_to_first_given(motion: torch.Tensor, given_values: torch.Tensor
     sx, sz = key[:, 1], key[:, 3]
     c, s = torch.cos(beta)[:, None], torch.sin(beta)[:, None]
 
+    m4, s4 = mean[:4], std[:4]
+
     def move(norm: torch.Tensor) -> torch.Tensor:
-        raw = norm * std + mean
+        # only dims 0:4 are de-normalized and moved; the 263 dims pass through untouched
+        raw = norm[..., :4] * s4 + m4
         dx, dz = raw[..., 1] - sx[:, None], raw[..., 3] - sz[:, None]
         # row vector (dx, 0, dz) @ R_y(beta), R_y(b) = [[c,0,s],[0,1,0],[-s,0,c]]
-        moved = raw.clone()
-        moved[..., 0] = raw[..., 0] + beta[:, None]
-        moved[..., 1] = dx * c - dz * s
-        moved[..., 3] = dx * s + dz * c
-        return (moved - mean) / std
+        moved = torch.stack([raw[..., 0] + beta[:, None], dx * c - dz * s, raw[..., 2], dx * s + dz * c], dim=-1)
+        return torch.cat([(moved - m4) / s4, norm[..., 4:]], dim=-1)
 
     return move(motion), move(given_values)
 
@@ -251,22 +271,42 @@ class Trainer:
             self.model.parameters(), lr=self.t.lr, betas=tuple(self.t.betas), weight_decay=self.t.weight_decay
         )
         cuda = self.device.type == "cuda"
-        self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.t.precision) if cuda else None
+        # CUDA: bf16 or fp16 autocast; CPU: bf16 autocast (fp16 runs fp32 there). The
+        # master weights, the optimizer and the loss stay fp32.
+        if cuda:
+            self.amp_dtype = {"bf16": torch.bfloat16, "fp16": torch.float16}.get(self.t.precision)
+        else:
+            self.amp_dtype = torch.bfloat16 if self.t.precision == "bf16" else None
         self.scaler = torch.amp.GradScaler("cuda", enabled=self.amp_dtype is torch.float16)
         self.text = text
         self.gen = torch.Generator().manual_seed(self.t.seed * 1_000_003 + rank)
         self.dim_mask = given_dim_mask(self.device)
         self.step = 0
         self.counters = {"pseudo_rows": 0, "pseudo_steps": 0, "ema_updates": 0, "ema_copies": 0, "no_given_rows": 0}
+        # seconds per part of a step, summed over steps, when set to a dict (bench_train.py)
+        self.timer: dict | None = None
+        self._t_last = 0.0
 
     def autocast(self):
         if self.amp_dtype is None:
             return nullcontext()
-        return torch.autocast("cuda", dtype=self.amp_dtype)
+        return torch.autocast(self.device.type, dtype=self.amp_dtype)
+
+    def _tick(self, part: str) -> None:
+        """Charge the time since the last tick to `part` (only with self.timer set)."""
+        if self.timer is None:
+            return
+        if self.device.type == "cuda":
+            torch.cuda.synchronize(self.device)
+        now = time.perf_counter()
+        self.timer[part] = self.timer.get(part, 0.0) + now - self._t_last
+        self._t_last = now
 
     def prepare(self, batch: dict) -> dict:
         """Model inputs and targets for one batch (all random draws from self.gen, on the CPU)."""
         t, g, dev = self.t, self.gen, self.device
+        if self.timer is not None:
+            self._t_last = time.perf_counter()
         motion = batch["motion"].float()
         B, T, _ = motion.shape
         lengths = torch.as_tensor(batch["length"], dtype=torch.int64).reshape(B)
@@ -283,7 +323,9 @@ class Trainer:
 
         motion = motion.to(dev)
         given_d, stage_d, k_d = given.to(dev), stage.to(dev), k.to(dev)
+        self._tick("draws")
         feats, tvalid = self.text(texts)
+        self._tick("text")
         # the frames conditions are read from: given frames as the keyframe encoder
         # makes them (pmg.data's "given": yaw/ric from the pose itself, contacts from
         # heights, masked), earlier ones full
@@ -294,6 +336,7 @@ class Trainer:
         if t.canonicalize_given and self.mean is not None:
             motion, given_values = canonicalize_to_first_given(motion, given_values, given_d, self.mean, self.std)
         frames = torch.where(given_d[..., None], given_values, motion)
+        self._tick("canonicalize")
 
         n_pseudo = int(pseudo.sum())
         if n_pseudo:
@@ -309,40 +352,78 @@ class Trainer:
                 pred = self.ema(xt, tgt.pos, tgt.valid, te.to(dev), *c, feats[rows], tvalid[rows])
             frames = frames.clone()
             frames[rows] = scatter_slots(frames[rows], pred.float(), tgt.pos, tgt.valid)
+            self._tick("pseudo_ema_pass")
 
         cond = build_cond(frames, stage_d, k_d)
         tgt = build_targets(motion, stage_d, k_d)
         noise = torch.randn(tgt.values.shape, generator=g).to(dev)
         t_d = t_step.to(dev)
         xt = torch.where(tgt.valid[..., None], q_sample(tgt.values, t_d, noise), torch.zeros_like(noise))
+        self._tick("cond_targets")
         return dict(
             x=xt, x_pos=tgt.pos, x_valid=tgt.valid, t=t_d, cond=cond.cond, cond_pos=cond.cond_pos,
             cond_kind=cond.cond_kind, text=feats, text_valid=tvalid, target=tgt.values,
             n_pseudo=n_pseudo, n_no_given=int((~given.any(dim=1)).sum()),
         )
 
+    def length_chunks(self, inp: dict) -> list[dict]:
+        """The batch's rows sorted by their number of target slots and cut into
+        `train.length_chunks` pieces, each trimmed to its own longest target, condition
+        and text. A batch pads every row to its longest (a text-only row's whole clip), so
+        about half its slots were padding; attention costs the square of that. Rows are
+        independent (per-row masks), so the loss and gradient are the batch's."""
+        B = inp["x"].shape[0]
+        n = max(1, min(int(self.t.length_chunks), B))
+        if n == 1:
+            return [inp]
+        order = torch.argsort(inp["x_valid"].sum(dim=1), stable=True)
+        out = []
+        for rows in torch.tensor_split(order, n):
+            g = max(1, int(inp["x_valid"][rows].sum(dim=1).max()))
+            c = max(1, int((inp["cond_kind"][rows] != 0).sum(dim=1).max()))
+            L = max(1, int(inp["text_valid"][rows].sum(dim=1).max()))
+            out.append({
+                "x": inp["x"][rows, :g], "x_pos": inp["x_pos"][rows, :g], "x_valid": inp["x_valid"][rows, :g],
+                "t": inp["t"][rows], "cond": inp["cond"][rows, :c], "cond_pos": inp["cond_pos"][rows, :c],
+                "cond_kind": inp["cond_kind"][rows, :c], "text": inp["text"][rows, :L],
+                "text_valid": inp["text_valid"][rows, :L], "target": inp["target"][rows, :g],
+            })
+        return out
+
     def train_step(self, batch: dict) -> dict:
         self.model.train()
         inp = self.prepare(batch)
-        with self.autocast():
-            pred = self.net(
-                inp["x"], inp["x_pos"], inp["x_valid"], inp["t"], inp["cond"], inp["cond_pos"], inp["cond_kind"],
-                inp["text"], inp["text_valid"],
-            )
-        loss = x0_loss(pred, inp["target"], inp["x_valid"])
         self.opt.zero_grad(set_to_none=True)
-        self.scaler.scale(loss).backward()
+        chunks = self.length_chunks(inp)
+        n_valid = inp["x_valid"].sum().clamp(min=1)
+        loss = torch.zeros(())
+        for i, ch in enumerate(chunks):
+            # one backward per chunk (DDP syncs gradients on the last only)
+            sync = nullcontext() if i == len(chunks) - 1 or not hasattr(self.net, "no_sync") else self.net.no_sync()
+            with sync:
+                with self.autocast():
+                    pred = self.net(
+                        ch["x"], ch["x_pos"], ch["x_valid"], ch["t"], ch["cond"], ch["cond_pos"], ch["cond_kind"],
+                        ch["text"], ch["text_valid"],
+                    )
+                part = x0_loss(pred, ch["target"], ch["x_valid"]) * (ch["x_valid"].sum() / n_valid)
+                self._tick("forward")
+                self.scaler.scale(part).backward()
+                self._tick("backward")
+            loss = loss + part.detach().float()
         if self.t.grad_clip > 0:
             self.scaler.unscale_(self.opt)
             torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.t.grad_clip)
         self.scaler.step(self.opt)
         self.scaler.update()
+        self._tick("optimizer")
         self.step += 1
         if self.step % self.t.ema_every == 0:
             copy_only = self.step <= self.t.ema_start
             ema_update(self.ema, self.model, self.t.ema_decay, copy_only)
             self.counters["ema_updates"] += 1
             self.counters["ema_copies"] += int(copy_only)
+        self._tick("ema_update")
         self.counters["pseudo_rows"] += inp["n_pseudo"]
         self.counters["pseudo_steps"] += int(inp["n_pseudo"] > 0)
         self.counters["no_given_rows"] += inp["n_no_given"]
@@ -408,6 +489,93 @@ def _atomic_save(obj, path: Path) -> None:
     os.replace(tmp, path)
 
 
+# ---------------------------------------------------------------------------------------------
+# the compact resume state (--state): one file, overwritten, small enough for a repository
+# ---------------------------------------------------------------------------------------------
+
+
+def _pack16(x: torch.Tensor) -> dict:
+    """fp16 with a per-tensor scale: the largest |x| maps to 2^15, so values down to
+    2^-29 of it keep fp16's 11-bit mantissa (relative error <= 2^-11) and only values
+    below ~2^-39 of it flush to 0."""
+    x = x.detach().float().cpu()
+    amax = float(x.abs().max()) if x.numel() else 0.0
+    scale = amax / 32768.0 if amax > 0 else 1.0
+    return {"q": (x / scale).to(torch.float16), "scale": scale}
+
+
+def _unpack16(p: dict) -> torch.Tensor:
+    return p["q"].float() * p["scale"]
+
+
+def compact_optimizer_state(sd: dict) -> dict:
+    """AdamW state dict with exp_avg stored as _pack16(exp_avg) and exp_avg_sq as
+    _pack16(sqrt(exp_avg_sq)) (the square root halves the dynamic range, and Adam divides
+    by sqrt(v), so its relative error is what the update sees)."""
+    state = {}
+    for i, st in sd["state"].items():
+        out = {}
+        for k, v in st.items():
+            if k == "exp_avg":
+                out["exp_avg"] = _pack16(v)
+            elif k in ("exp_avg_sq", "max_exp_avg_sq"):
+                out["sqrt_" + k] = _pack16(v.float().sqrt())
+            else:  # "step"
+                out[k] = v
+        state[i] = out
+    return {"state": state, "param_groups": copy.deepcopy(sd["param_groups"])}
+
+
+def expand_optimizer_state(c: dict) -> dict:
+    """Inverse of compact_optimizer_state (fp32 moments, up to the fp16 rounding)."""
+    state = {}
+    for i, st in c["state"].items():
+        out = {}
+        for k, v in st.items():
+            if k == "exp_avg":
+                out[k] = _unpack16(v)
+            elif k.startswith("sqrt_"):
+                out[k[len("sqrt_"):]] = _unpack16(v).square()
+            else:
+                out[k] = v
+        state[i] = out
+    return {"state": state, "param_groups": copy.deepcopy(c["param_groups"])}
+
+
+def compact_state(ck: dict, log_lines: list[str], rng_ranks: dict | None = None) -> dict:
+    """The --state dict of a full checkpoint dict: everything of it (model and EMA fp32,
+    step, epoch/batch position, RNG states, counters, config, normalization,
+    provenance), the optimizer moments in fp16 (compact_optimizer_state), the training
+    log's lines and, under DDP, the RNG states of ranks > 0."""
+    st = {k: v for k, v in ck.items() if k not in ("format", "optimizer")}
+    st["format"] = STATE_FORMAT
+    st["optimizer"] = compact_optimizer_state(ck["optimizer"])
+    st["log"] = list(log_lines)
+    if rng_ranks:
+        st["rng_ranks"] = rng_ranks
+    return st
+
+
+def checkpoint_from_state(st: dict) -> dict:
+    """A full checkpoint dict (pmg-checkpoint/1) rebuilt from a --state dict."""
+    if st.get("format") != STATE_FORMAT:
+        raise ValueError(f"not a {STATE_FORMAT} file (format {st.get('format')!r})")
+    ck = {k: v for k, v in st.items() if k not in ("format", "optimizer", "log", "rng_ranks")}
+    ck["format"] = "pmg-checkpoint/1"
+    ck["optimizer"] = expand_optimizer_state(st["optimizer"])
+    return ck
+
+
+def _log_lines(path: Path, upto_step: int | None = None) -> list[str]:
+    """Lines of a log.jsonl (those with step <= upto_step when given)."""
+    if not path.is_file():
+        return []
+    lines = [ln for ln in path.read_text().splitlines() if ln.strip()]
+    if upto_step is not None:
+        lines = [ln for ln in lines if int(json.loads(ln).get("step", 0)) <= upto_step]
+    return lines
+
+
 def _setup_distributed(device_arg: str | None):
     world = int(os.environ.get("WORLD_SIZE", "1"))
     rank = int(os.environ.get("RANK", "0"))
@@ -434,25 +602,42 @@ def train(
     batch_size: int | None = None,
     quiet: bool = False,
     argv: list[str] | None = None,
+    state: str | Path | None = None,
 ) -> Path:
-    """Train (or resume) a run; returns RUN_DIR/checkpoint.pt."""
+    """Train (or resume) a run; returns RUN_DIR/checkpoint.pt.
+
+    With `state`, a compact resume state (compact_state) is also written there with
+    every checkpoint; `resume` then continues from whichever of RUN_DIR/checkpoint.pt and
+    `state` is further on (the checkpoint on a tie), so a fresh machine needs only the
+    state file: RUN_DIR (checkpoint.pt, config.json, log.jsonl) is recreated from it."""
     from pmg import data as pdata
     from pmg.text import load_text_encoder
 
     rank, world, dev = _setup_distributed(device)
     out = Path(out_dir)
     ck_path = out / CHECKPOINT
-    ck = None
+    state_path = None if state is None else Path(state)
+    ck, from_state = None, None
     if resume:
-        if not ck_path.is_file():
-            raise SystemExit(f"--resume: {ck_path} does not exist")
-        ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        if ck_path.is_file():
+            ck = torch.load(ck_path, map_location="cpu", weights_only=False)
+        if state_path is not None and state_path.is_file():
+            st = torch.load(state_path, map_location="cpu", weights_only=False)
+            if ck is None or int(st["step"]) > int(ck["step"]):
+                from_state = st
+                ck = checkpoint_from_state(st)
+        if ck is None:
+            if state_path is None:
+                raise SystemExit(f"--resume: {ck_path} does not exist")
+            raise SystemExit(f"--resume: neither {ck_path} nor {state_path} exists")
         saved = Config.from_dict(ck["config"])
         if cfg is not None and cfg.model.to_dict() | {"text_dim": 0} != saved.model.to_dict() | {"text_dim": 0}:
             raise SystemExit("--resume: the model section of --config differs from the checkpoint's")
         cfg = saved
     elif ck_path.exists():
         raise SystemExit(f"{ck_path} exists: pass --resume to continue that run, or choose another --out")
+    elif state_path is not None and state_path.exists():
+        raise SystemExit(f"{state_path} exists: pass --resume to continue that run, or choose another --state")
     if cfg is None:
         raise SystemExit("--config is required unless --resume")
     if steps is not None:
@@ -491,17 +676,29 @@ def train(
         rng = ck["rng"]
         if rank > 0:
             side = out / "rng" / f"rank{rank}.pt"
-            rng = torch.load(side, weights_only=False) if side.is_file() else None
+            if from_state is not None:
+                rng = from_state.get("rng_ranks", {}).get(rank)
+            else:
+                rng = torch.load(side, weights_only=False) if side.is_file() else None
         if rng is not None:
             trainer.set_rng_state(rng)
 
+    # every caption now (each encoded alone, as a step would): steps cost the same from
+    # the first one on, and the encoder is not needed again
+    n_warm = text.warm([c for smp in ds.samples for c in smp.captions] + [""])
+    ds.warm()
+
     config_dict = cfg.to_dict()
     if is0:
+        if ck is not None:  # the log up to the resumed step (a state's, or RUN_DIR's own)
+            lines = from_state["log"] if from_state is not None else _log_lines(out / LOG, trainer.step)
+            (out / LOG).write_text("".join(ln + "\n" for ln in lines))
         (out / "config.json").write_text(json.dumps(config_dict, indent=2) + "\n")
         print(
             f"pmg-train: {cfg.name}: {count_parameters(model) / 1e6:.3f}M parameters, {len(ds)} samples, "
             f"{steps_per_epoch} steps/epoch, batch {tc.batch_size} ({world} x {per_rank}), device {dev}, "
-            f"step {trainer.step} -> {tc.steps}",
+            f"step {trainer.step} -> {tc.steps}" + (f" (resumed from {state_path})" if from_state is not None else "")
+            + f", {n_warm} captions encoded",
             file=sys.stderr,
         )
     provenance = {
@@ -519,8 +716,7 @@ def train(
                 _atomic_save(trainer.rng_state(), out / "rng" / f"rank{rank}.pt")
             dist.barrier()
         if is0:
-            _atomic_save(
-                {
+            full = {
                     "format": "pmg-checkpoint/1",
                     "config": config_dict,
                     **trainer.state(),
@@ -529,9 +725,18 @@ def train(
                     "rng": trainer.rng_state(),
                     "normalization": {"mean": np.asarray(mean, np.float32).tolist(), "std": np.asarray(std, np.float32).tolist()},
                     "provenance": {**provenance, "steps": trainer.step, "text_truncated": text.truncated},
-                },
-                ck_path,
-            )
+            }
+            _atomic_save(full, ck_path)
+            if state_path is not None:
+                if log_f is not None:
+                    log_f.flush()
+                ranks = {r: torch.load(out / "rng" / f"rank{r}.pt", weights_only=False) for r in range(1, world)}
+                state_path.parent.mkdir(parents=True, exist_ok=True)
+                _atomic_save(compact_state(full, _log_lines(out / LOG), ranks), state_path)
+                size = state_path.stat().st_size
+                if size > STATE_MAX_BYTES:
+                    print(f"pmg-train: warning: {state_path} is {size / 1e6:.1f} MB (> {STATE_MAX_BYTES / 1e6:.0f} MB)",
+                          file=sys.stderr)
 
     loader_gen = torch.Generator().manual_seed(tc.seed)  # keeps DataLoader off the global RNG
 
@@ -554,6 +759,8 @@ def train(
         bar = tqdm(total=tc.steps, initial=trainer.step, desc=cfg.name, dynamic_ncols=True)
 
     log_f = open(out / LOG, "a") if is0 else None
+    if from_state is not None:  # RUN_DIR/checkpoint.pt from the state right away
+        save()
     it = loader_at(epoch, batch_in_epoch)
     t0 = time.time()
     last_t, last_step = t0, trainer.step
@@ -617,7 +824,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--steps", type=int, help="total optimizer steps (overrides train.steps)")
     p.add_argument("--batch-size", type=int, help="global batch size (overrides train.batch_size)")
     p.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda when available")
-    p.add_argument("--resume", action="store_true", help="continue RUN_DIR/checkpoint.pt exactly")
+    p.add_argument("--resume", action="store_true",
+                   help="continue RUN_DIR/checkpoint.pt exactly (or --state, when RUN_DIR is missing or behind it)")
+    p.add_argument("--state", help="also keep a compact resume state in this one file (e.g. models/state/bandai/state.pt), "
+                   "rewritten with every checkpoint; with --resume, continue from it on a fresh machine")
     p.add_argument("--threads", type=int, help="torch CPU threads")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     a = p.parse_args(argv)
@@ -626,7 +836,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(a.config) if a.config else None
     train(
         cfg, a.data, a.out, steps=a.steps, device=a.device, resume=a.resume, batch_size=a.batch_size,
-        quiet=a.quiet, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]),
+        quiet=a.quiet, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]), state=a.state,
     )
 
 
