@@ -15,8 +15,10 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   from it, after the last forwards;
 - root height comes from the HumanML3D root-height channel (dim 7), shifted by the
   mismatch at the given frames (a given frame's own height against its neighbour's
-  channel): linearly between two of them, fading out over
-  ``HEIGHT_FADE`` frames beyond the first and last;
+  channel): linearly between two of them, held beyond the first and the last. The
+  mismatch is mostly the user's character against the reference skeleton the model
+  knows; a taller character keeps its feet on the floor only if the shift stays (scaled
+  15% up, the lowest foot went from -16 cm with a 10-frame fade to -3 cm held);
 - with no given frame, frame 0 is at the XZ origin with yaw 0 (the training clips'
   start).
 
@@ -42,7 +44,6 @@ from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
 ROOT_HEIGHT = 7
-HEIGHT_FADE = 10  # frames over which a given frame's height mismatch fades out beyond it
 
 
 def _wrap(a: float) -> float:
@@ -143,9 +144,9 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
         d = {a: float(raw[a, 2] - h[a]) for a in anchors}
         for t in range(lo, hi):
             if t <= a0:
-                shift[t] = d[a0] * max(0.0, 1.0 - (a0 - t) / HEIGHT_FADE)
+                shift[t] = d[a0]
             elif t >= last:
-                shift[t] = d[last] * max(0.0, 1.0 - (t - last) / HEIGHT_FADE)
+                shift[t] = d[last]
         for a, b in zip(anchors[:-1], anchors[1:]):
             for t in range(a + 1, b):
                 shift[t] = d[a] + (d[b] - d[a]) * (t - a) / (b - a)

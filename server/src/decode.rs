@@ -14,7 +14,9 @@
 //!   given frame and arrives at the next exactly; before the first given frame it is
 //!   integrated backwards from it, after the last forwards;
 //! - root height is the HumanML3D root-height channel (dim 7), shifted to meet the
-//!   given frames (linear between two, fading out over [`HEIGHT_FADE`] frames beyond);
+//!   given frames: linear between two, held beyond the first and the last (the mismatch
+//!   is mostly the user's character against the reference skeleton: a taller one keeps
+//!   its feet on the floor only if the shift stays);
 //! - with no given frame, frame 0 is at the XZ origin with yaw 0.
 //!
 //! A given frame's velocity and height dims are not part of what it carries, so it
@@ -34,8 +36,6 @@ pub const ROOT_ROT_VEL: usize = 4;
 pub const ROOT_LIN_VEL: usize = 5;
 /// Dim of the HumanML3D root height.
 pub const ROOT_HEIGHT: usize = 7;
-/// Frames over which a given frame's height mismatch fades out beyond it.
-pub const HEIGHT_FADE: f64 = 10.0;
 /// First dim of ric (joints 1..21, 3 each).
 const RIC: usize = 8;
 
@@ -196,9 +196,9 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
         let (d0, dl) = (d(a0), d(last));
         for (t, s) in shift.iter_mut().enumerate().take(hi).skip(lo) {
             if t <= a0 {
-                *s = d0 * (1.0 - (a0 - t) as f64 / HEIGHT_FADE).max(0.0);
+                *s = d0;
             } else if t >= last {
-                *s = dl * (1.0 - (t - last) as f64 / HEIGHT_FADE).max(0.0);
+                *s = dl;
             }
         }
         for pair in anchors.windows(2) {
@@ -343,9 +343,9 @@ mod tests {
         }
         // the yaw goes the short way round: from 0.5 to -2.9 is +2.88 rad, not -3.4
         assert!(r.phi[9] > r.phi[2]);
-        // the height fades from the given frames' mismatch back to the model's channel
-        assert!((r.root[0][1] - (0.85 + 0.1 * 0.8)).abs() < 1e-6);
-        assert!((r.root[11][1] - (0.85 - 0.05 * 0.8)).abs() < 1e-6);
+        // the height keeps the given frames' mismatch beyond the first and the last
+        assert!((r.root[0][1] - (0.85 + 0.1)).abs() < 1e-6);
+        assert!((r.root[11][1] - (0.85 - 0.05)).abs() < 1e-6);
         // before the first and after the last given frame: integrated from it
         let d = step([0.02, 0.04], r.phi[10]);
         assert!((r.root[10][0] - (0.2 + d[0])).abs() < 1e-6);
