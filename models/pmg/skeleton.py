@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .motion import NUM_JOINTS, PARENTS, RAW_OFFSETS, REFERENCE_BONE_LENGTHS, _across, bone_lengths
+from .motion import NUM_JOINTS, PARENTS, RAW_OFFSETS, REFERENCE_BONE_LENGTHS, _across, _qinv, _qmul, _qrot, bone_lengths
 
 REST_DIRECTIONS = RAW_OFFSETS  # [22, 3], unit (row 0 unused)
 # Topological order: every parent before its children (PARENTS[j] < j holds for SMPL-22).
@@ -38,29 +38,8 @@ assert all(PARENTS[j] < j for j in ORDER)
 # -- quaternions (w, x, y, z), float64 -------------------------------------------------------
 
 
-def qmul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    aw, ax, ay, az = np.moveaxis(a, -1, 0)
-    bw, bx, by, bz = np.moveaxis(b, -1, 0)
-    return np.stack(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ],
-        axis=-1,
-    )
-
-
-def qconj(q: np.ndarray) -> np.ndarray:
-    return q * np.array([1.0, -1.0, -1.0, -1.0])
-
-
-def qrot(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v [..., 3] by unit quaternions q [..., 4]."""
-    w, u = q[..., :1], q[..., 1:]
-    uv = np.cross(u, v)
-    return v + 2.0 * (w * uv + np.cross(u, uv))
+# (w, x, y, z) products, conjugates and rotations are pmg.motion's (HumanML3D's own code)
+qmul, qconj, qrot = _qmul, _qinv, _qrot
 
 
 def qbetween(u: np.ndarray, v: np.ndarray) -> np.ndarray:

@@ -10,35 +10,9 @@ from pmg.config import configs_dir, load_config
 from pmg.model import load_checkpoint
 from pmg.motion import given_mask
 from pmg.train import TextFeatures, Trainer, main, train
+from train_support import data_dir, one_thread, read_log, tiny_cfg  # noqa: F401 (fixtures)
 
 pdata = pytest.importorskip("pmg.data")
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    pdata.write_synthetic_dataset(root, n_clips=24, seed=0)
-    return root
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    # two shared cores: intra-op threads spin against each other (40x slower LayerNorm)
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def tiny_cfg(**train):
-    cfg = load_config(configs_dir() / "tiny.toml")
-    for k, v in train.items():
-        setattr(cfg.train, k, v)
-    return cfg
-
-
-def read_log(run):
-    return [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
 
 
 def test_train_loss_down_with_ema_and_pseudo_frames(data_dir, tmp_path):

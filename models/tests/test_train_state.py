@@ -15,32 +15,7 @@ from pmg.train import (
     STATE_FORMAT, STATE_MAX_BYTES, Trainer, checkpoint_from_state, compact_optimizer_state,
     expand_optimizer_state, main, train,
 )
-
-
-@pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("synth")
-    D.write_synthetic_dataset(root, n_clips=24, seed=0)
-    return root
-
-
-@pytest.fixture(autouse=True)
-def one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
-
-
-def tiny_cfg(**train):
-    cfg = load_config(configs_dir() / "tiny.toml")
-    for k, v in train.items():
-        setattr(cfg.train, k, v)
-    return cfg
-
-
-def read_log(run):
-    return [json.loads(l) for l in (run / "log.jsonl").read_text().splitlines()]
+from train_support import data_dir, one_thread, read_log, tiny_cfg  # noqa: F401 (fixtures)
 
 
 KW = dict(pseudo_start=2, ema_start=4, ema_every=2, ckpt_every=5, log_every=1)
