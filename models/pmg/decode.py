@@ -13,7 +13,9 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   way round), then, with the corrected yaw, the XZ position. The motion leaves a and
   arrives at b exactly. Before the first given frame the path is integrated backwards
   from it, after the last forwards;
-- root height comes from the HumanML3D root-height channel (dim 7), shifted by the
+- root height comes from the HumanML3D root-height channel (dim 7), a 5-frame moving
+  mean of it (the channel jitters: at 6,000 steps it made 80% of the root's
+  acceleration), shifted by the
   mismatch at the given frames (a given frame's own height against its neighbour's
   channel): linearly between two of them, held beyond the first and the last. The
   mismatch is mostly the user's character against the reference skeleton the model
@@ -44,6 +46,7 @@ from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
 ROOT_HEIGHT = 7
+HEIGHT_SMOOTH = 2  # frames each side of the height channel's moving mean
 
 
 def _wrap(a: float) -> float:
@@ -79,7 +82,13 @@ def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
             w[t], v[t], h[t] = 0.0, 0.0, raw[t, 2]
         else:
             w[t], v[t], h[t] = raw[src, ROOT_ROT_VEL], raw[src, ROOT_LIN_VEL], raw[src, ROOT_HEIGHT]
-    return w, v, h
+    # the height channel jitters from frame to frame (most of the root's acceleration was
+    # vertical): a centred mean over 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
+    hs = h.copy()
+    for t in range(lo, hi):
+        a, b = max(lo, t - HEIGHT_SMOOTH), min(hi, t + HEIGHT_SMOOTH + 1)
+        hs[t] = h[a:b].sum() / (b - a)
+    return w, v, hs
 
 
 def _step(v: np.ndarray, phi: float) -> np.ndarray:

@@ -13,7 +13,8 @@
 //!   the shortest way round, then XZ with the corrected yaw), so the motion leaves one
 //!   given frame and arrives at the next exactly; before the first given frame it is
 //!   integrated backwards from it, after the last forwards;
-//! - root height is the HumanML3D root-height channel (dim 7), shifted to meet the
+//! - root height is a 5-frame moving mean of the HumanML3D root-height channel
+//!   (dim 7; the channel jitters from frame to frame), shifted to meet the
 //!   given frames: linear between two, held beyond the first and the last (the mismatch
 //!   is mostly the user's character against the reference skeleton: a taller one keeps
 //!   its feet on the floor only if the shift stays);
@@ -36,6 +37,8 @@ pub const ROOT_ROT_VEL: usize = 4;
 pub const ROOT_LIN_VEL: usize = 5;
 /// Dim of the HumanML3D root height.
 pub const ROOT_HEIGHT: usize = 7;
+/// Frames each side of the height channel's moving mean.
+pub const HEIGHT_SMOOTH: usize = 2;
 /// First dim of ric (joints 1..21, 3 each).
 const RIC: usize = 8;
 
@@ -119,6 +122,16 @@ fn root_channels(
                 h[t] = h[s];
             }
         }
+    }
+    // the height channel jitters from frame to frame: a centred mean over
+    // 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
+    let raw_h = h.clone();
+    for (t, ht) in h.iter_mut().enumerate().take(hi).skip(lo) {
+        let (a, b) = (
+            t.saturating_sub(HEIGHT_SMOOTH).max(lo),
+            (t + HEIGHT_SMOOTH + 1).min(hi),
+        );
+        *ht = raw_h[a..b].iter().sum::<f64>() / (b - a) as f64;
     }
     (w, v, h)
 }
