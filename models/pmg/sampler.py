@@ -374,9 +374,11 @@ def generate_with(
     given = res.stage_of_frame == 0
     out = output(raw, given, transform, foot_lock=foot_lock)
     # what each stage event carries: the same output stages on the frames obtained so far
+    # (the last stage knows every frame: its event carries the final joints, not run again)
     stage_joints = [
-        output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
-               placement=out.placement).joints[res.stage_of_frame == k]
+        (out if k == res.n_stages else
+         output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
+                placement=out.placement)).joints[res.stage_of_frame == k]
         for k in range(1, res.n_stages + 1)
     ]
     return GenerateResult(joints=out.joints, raw=raw, sample=res, transform=out.placement, rotations=out.rotations,
