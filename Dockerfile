@@ -1,8 +1,8 @@
 # syntax=docker/dockerfile:1
 #
-# The pmg service image: the `pmg` binary, the ONNX Runtime shared library
-# (from the PyPI wheel `onnxruntime`, as scripts/ort-env.sh does) and one
-# model bundle.
+# The pmg service image: the `pmg` binary (the web studio and its three.js from
+# npm built in), the ONNX Runtime shared library (from the PyPI wheel
+# `onnxruntime`, as scripts/ort-env.sh does) and one model bundle.
 #
 #   docker build -t pmg:0.1.0 .                                        # models/bundles/default
 #   docker build -t pmg:tiny --build-arg BUNDLE=models/bundles/tiny .  # the tiny test bundle
@@ -11,11 +11,18 @@
 # Needs BuildKit (the default builder of current Docker) for the cache mounts.
 
 ARG RUST_VERSION=1.95
+ARG NODE_VERSION=20
 ARG DEBIAN_RELEASE=bookworm
 ARG PYTHON_VERSION=3.11
 # Keep in step with scripts/ort-env.sh. The library must provide the ONNX
 # Runtime API version the server's `ort` crate is built for (api-31).
 ARG ONNXRUNTIME_VERSION=1.32.0
+
+# --- 0. three.js for the web studio (npm; embedded into the binary) ----------
+FROM node:${NODE_VERSION}-${DEBIAN_RELEASE}-slim AS web
+WORKDIR /web
+COPY server/web/package.json server/web/package-lock.json ./
+RUN npm ci --omit=dev --no-audit --no-fund
 
 # --- 1. Build the server -----------------------------------------------------
 FROM rust:${RUST_VERSION}-${DEBIAN_RELEASE} AS builder
@@ -26,6 +33,8 @@ WORKDIR /src
 COPY Cargo.toml Cargo.lock ./
 COPY proto ./proto
 COPY server ./server
+# server/build.rs checks it, server/src/api/studio.rs embeds it (the page at GET /)
+COPY --from=web /web/node_modules ./server/web/node_modules
 # Debug info stays out of the image (the release profile keeps some for perf).
 ENV CARGO_PROFILE_RELEASE_STRIP=debuginfo
 RUN --mount=type=cache,target=/usr/local/cargo/registry \

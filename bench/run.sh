@@ -21,6 +21,7 @@ want_bin=1
 for a in "$@"; do case "$a" in --bin|--bin=*|-h|--help) want_bin=0 ;; esac; done
 if [ "$want_bin" = 1 ] && [ -z "${PMG_BIN:-}" ] && [ ! -x target/release/pmg ]; then
   echo "bench/run.sh: building target/release/pmg" >&2
+  bash scripts/web-deps.sh >&2
   cargo build --release --locked -p pmg-server >&2
 fi
 exec "$py" bench/bench.py "$@"

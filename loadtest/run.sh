@@ -87,6 +87,7 @@ if [ -z "$bin" ]; then
   bin="$root/target/release/pmg"
   if [ ! -x "$bin" ]; then
     echo "loadtest/run.sh: building target/release/pmg" >&2
+    bash scripts/web-deps.sh >&2
     cargo build --release --locked -p pmg-server >&2
   fi
 fi

@@ -206,3 +206,142 @@ def test_a_foot_lock_that_is_not_a_boolean_is_named(server):
     assert status == 422, err
     assert err["type"] == "schema_mismatch" and err["field"] == "foot_lock"
     assert "boolean" in err["error"]
+
+
+# -- BVH and glb files (formats "bvh", "glb", "glb_bones") ---------------------------------
+
+FILE_FORMATS = ("bvh", "glb", "glb_bones")
+
+
+def _turned(pose: np.ndarray, yaw: float, shift: tuple[float, float]) -> list:
+    c, s = np.cos(yaw), np.sin(yaw)
+    rot = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+    root = pose[0] * [1, 0, 1]
+    return ((pose - root) @ rot.T + root + np.array([shift[0], 0.0, shift[1]])).tolist()
+
+
+def _file_requests() -> dict[str, dict]:
+    """Text only; a turn through 180 degrees; walking backwards (facing +Z, going -Z)."""
+    pose = _world_pose("walk", 3).astype(np.float64)
+    base = {"text": "a person walks forward", "frames": 40, "steps": 3, "stages": 3, "seed": 7,
+            "formats": ["joints", *FILE_FORMATS]}
+    face = -M.facing_yaw(pose[None])[0]  # turns the pose to face +Z
+    return {
+        "text_only": base,
+        "turn_180": {**base, "text": "a person turns around", "keyframes": [
+            {"frame": 0, "joints": _turned(pose, face, (0, 0))},
+            {"frame": 39, "joints": _turned(pose, face + np.pi, (0, 0))}]},
+        "backwards": {**base, "text": "a person walks backwards", "keyframes": [
+            {"frame": 0, "joints": _turned(pose, face, (0, 0))},
+            {"frame": 39, "joints": _turned(pose, face, (0, -2.0))}]},
+    }
+
+
+@pytest.fixture(scope="module")
+def file_responses(server, tmp_path_factory):
+    """name -> (the sample's joints, {format: file path}) of each of `_file_requests`."""
+    import base64
+
+    d = tmp_path_factory.mktemp("files")
+    out = {}
+    for name, req in _file_requests().items():
+        status, body = _call(server + "/v1/generate", req)
+        assert status == 200, body
+        sample = body["samples"][0]
+        paths = {}
+        for fmt in FILE_FORMATS:
+            path = d / (f"{name}.bvh" if fmt == "bvh" else f"{name}-{fmt}.glb")
+            if fmt == "bvh":
+                path.write_text(sample["bvh"])
+            else:
+                path.write_bytes(base64.b64decode(sample[fmt]))
+            paths[fmt] = path
+        out[name] = (np.asarray(sample["joints"], np.float64), paths)
+    return out
+
+
+def test_files_read_back_to_the_joints(file_responses):
+    """pmg's own readers (pmg.bvh for BVH; the glb node hierarchy) give the JSON joints back."""
+    from pmg import bvh_writer, gltf_writer
+
+    for name, (joints, paths) in file_responses.items():
+        np.testing.assert_allclose(bvh_writer.bvh_joints(paths["bvh"].read_text()), joints, atol=1e-4,
+                                   err_msg=name)
+        for fmt in ("glb", "glb_bones"):
+            np.testing.assert_allclose(gltf_writer.glb_joints(paths[fmt].read_bytes()), joints, atol=1e-4,
+                                       err_msg=f"{name} {fmt}")
+
+
+def test_the_turn_and_the_walk_backwards_do_turn_and_go_backwards(file_responses):
+    """The requests test what they say: the keyframes' facings differ by 180 degrees, and
+    the backwards walk ends 2 m behind where it starts, facing forward."""
+    j_turn = file_responses["turn_180"][0]
+    yaw = M.facing_yaw(j_turn[[0, -1]].astype(np.float32))
+    assert abs(abs(np.angle(np.exp(1j * (yaw[1] - yaw[0])))) - np.pi) < 1e-3
+    j_back = file_responses["backwards"][0]
+    assert j_back[-1, 0, 2] - j_back[0, 0, 2] < -1.9
+
+
+def test_blender_imports_the_files_with_the_same_joints(file_responses):
+    sys.path.insert(0, str(ROOT / "tests"))
+    from blender_check import blender_evaluate_many, have_blender, to_pmg_order
+
+    if not have_blender():
+        if os.environ.get("PMG_REQUIRE_BLENDER") == "1":
+            pytest.fail("Blender not found; PMG_REQUIRE_BLENDER=1 requires it (scripts/test.sh installs it)")
+        pytest.skip("Blender not found")
+    keys = [(name, fmt) for name in file_responses for fmt in FILE_FORMATS]
+    results = blender_evaluate_many([file_responses[n][1][f] for n, f in keys])
+    for (name, fmt), r in zip(keys, results):
+        joints = file_responses[name][0]
+        err = np.abs(to_pmg_order(r) - joints).max()
+        assert r["frames"] == len(joints) and err <= 1e-3, f"{name} {fmt}: {err * 1e3:.3f} mm"
+
+
+def test_gltf_validator_reports_no_errors(file_responses):
+    validate = ROOT / "tests" / "gltf_validate.mjs"
+    node_modules = ROOT / "server" / "web" / "node_modules" / "gltf-validator"
+    if not node_modules.is_dir():
+        if os.environ.get("PMG_REQUIRE_GLTF_VALIDATOR") == "1":
+            pytest.fail(f"{node_modules} missing: `npm ci --prefix server/web` (scripts/test.sh runs it)")
+        pytest.skip("gltf-validator not installed")
+    files = [str(p[f]) for _, p in file_responses.values() for f in ("glb", "glb_bones")]
+    r = subprocess.run(["node", str(validate), *files], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stdout + r.stderr
+    report = json.loads(r.stdout)
+    for f in files:
+        assert report[f]["errors"] == 0 and report[f]["warnings"] == 0, (f, report[f])
+
+
+def test_a_file_format_returns_the_file_itself(server):
+    """`?format=bvh` or `Accept: application/x-bvh` (glb: model/gltf-binary) answer with the
+    file, as downloaded, the same as the JSON's."""
+    import base64
+
+    req = {**_file_requests()["turn_180"], "formats": ["joints", "bvh", "glb"]}
+    status, body = _call(server + "/v1/generate", req)
+    assert status == 200, body
+    for how, fmt, ctype in (("query", "bvh", "application/x-bvh"), ("accept", "bvh", "application/x-bvh"),
+                            ("query", "glb", "model/gltf-binary"), ("accept", "glb", "model/gltf-binary")):
+        url = server + "/v1/generate" + (f"?format={fmt}" if how == "query" else "")
+        headers = {"Content-Type": "application/json", **({"Accept": ctype} if how == "accept" else {})}
+        r = urllib.request.Request(url, data=json.dumps(req).encode(), headers=headers)
+        with urllib.request.urlopen(r, timeout=120) as resp:
+            assert resp.status == 200 and resp.headers["Content-Type"].startswith(ctype), (how, fmt)
+            assert "attachment" in resp.headers["Content-Disposition"]
+            data = resp.read()
+        want = body["samples"][0]["bvh"].encode() if fmt == "bvh" else base64.b64decode(body["samples"][0]["glb"])
+        assert data == want, (how, fmt)
+
+
+def test_bad_format_names_are_refused_with_the_allowed_values(server):
+    req = {"text": "a person walks", "frames": 40, "steps": 3, "formats": ["joints", "fbx"]}
+    status, err = _call(server + "/v1/generate", req)
+    assert status == 400 and err["field"] == "formats[1]"
+    for name in ("joints", "features", "rotations", "bvh", "glb", "glb_bones"):
+        assert f'"{name}"' in err["error"]
+    status, err = _call(server + "/v1/generate?format=fbx", {**req, "formats": None})
+    assert status == 400 and err["field"] == "format", err
+    assert '"bvh"' in err["error"] and '"glb"' in err["error"]
+    status, err = _call(server + "/v1/generate?format=bvh", {**req, "formats": None, "samples": 2})
+    assert status == 400 and err["field"] == "samples", err

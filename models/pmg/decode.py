@@ -22,7 +22,12 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   knows; a taller character keeps its feet on the floor only if the shift stays (scaled
   15% up, the lowest foot went from -16 cm with a 10-frame fade to -3 cm held);
 - with no given frame, frame 0 is at the XZ origin with yaw 0 (the training clips'
-  start).
+  start);
+- the root-relative pose (ric) of generated frames is moved by each given frame's
+  mismatch (its pose minus its nearest generated neighbour's), fading out over 0.5 s
+  (``anchor_poses``): without it the motion jumps into each keyframe (7.4 cm per frame at
+  the given frames against 3.9 in the real takes, at 6,000 steps; 4.4 with it, and the
+  joint error at 4 given frames went from 12.2 to 11.6 cm).
 
 A given frame's velocity and height dims are not part of what it carries (they are the
 mean after de-normalization), so a given frame uses those of its nearest generated
@@ -168,6 +173,41 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
+#: Frames over which a keyframe's pose mismatch fades out (0.5 s at 20 fps).
+FADE = 10
+
+
+def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
+    """Root-relative poses [n, 21, 3] (ric) of one run, each generated frame moved by the
+    given frames' mismatches so that the motion runs into every keyframe instead of
+    jumping to it. The mismatch at a given frame a is its pose minus the nearest
+    generated neighbour's (a+1, else a-1); it is added with weight ``1 - |t - a| / L``
+    (clipped at 0), ``L`` = FADE or, towards a nearer given frame, the distance to it (then
+    the two weights are linear between them and sum to 1)."""
+    n = len(ric)
+    out = ric.copy()
+    anchors = [int(a) for a in np.nonzero(given)[0]]
+    if not anchors:
+        return out
+    err = {}
+    for a in anchors:
+        nb = a + 1 if a + 1 < n and not given[a + 1] else (a - 1 if a > 0 and not given[a - 1] else None)
+        err[a] = ric[a] - ric[nb] if nb is not None else np.zeros_like(ric[a])
+    t = np.arange(n, dtype=np.float64)
+    corr = np.zeros_like(ric)
+    nxt = {a: b for a, b in zip(anchors[:-1], anchors[1:])}
+    prv = {b: a for a, b in nxt.items()}
+    for a in anchors:
+        # fade over FADE frames, or to the next/previous anchor when that is nearer
+        after = min(FADE, nxt.get(a, n + FADE) - a)
+        before = min(FADE, a - prv.get(a, -FADE - 1))
+        w = np.where(t >= a, 1 - (t - a) / after, 1 - (a - t) / before)
+        corr += np.clip(w, 0, 1)[:, None, None] * err[a]
+    gen = ~given
+    out[gen] = ric[gen] + corr[gen]
+    return out
+
+
 def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None) -> np.ndarray:
     """Canonical joints [N, 22, 3] (float64) of raw features [N, 267]: every joint from
     ric (dims 8:71) rotated by the decoded yaw plus the decoded root XZ, its height raised
@@ -184,6 +224,9 @@ def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None =
     root = np.where(given[:, None], raw[:, 1:4], root)
     shift = np.where(given, 0.0, shift)
     ric = raw[:, PMG_RIC].reshape(n, NUM_JOINTS - 1, 3)
+    ric = ric.copy()
+    for lo, hi in runs(known_m):
+        ric[lo:hi] = anchor_poses(ric[lo:hi], given[lo:hi])
     body = np.einsum("tji,tik->tjk", ric, rot_y(phi))
     body[..., 0] += root[:, None, 0]
     body[..., 2] += root[:, None, 2]

@@ -7,7 +7,13 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
 1. contact spans: maximal runs of frames whose channel is > 0.5;
 2. each span pins the joint's XZ at one point: the position at the span's given frame
    when it holds one (so a keyframe is never moved), else the joint's mean XZ over the
-   span. Heights are left as they are;
+   span. Heights are left as they are. A pin the leg cannot reach from the hip at some
+   frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
+   ball of the foot) ends the span before k, and the rest of it is a new span from k +
+   2 BLEND (so the foot blends out of the first pin and into the next; when k is the
+   span's first frame the span is halved instead): where the model
+   moves the body away over a planted foot (keyframes that carry the root far) the foot
+   lets go instead of dragging the leg out straight behind it;
 3. a weight w per frame: 1 inside a span, falling linearly to 0 over ``BLEND`` frames
    on either side (the nearest span's pin), 0 at every given frame;
 4. the joint's displacement is ``w * (pin - p)`` in XZ. An ankle that is not pinned
@@ -36,16 +42,46 @@ LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
 REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
 
 
-def lock_targets(p: np.ndarray, contact: np.ndarray, given: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _pin(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """A span's pin: the XZ at its first given frame, else the mean XZ over it."""
+    g = [t for t in range(lo, hi) if given[t]]
+    return p[g[0], [0, 2]] if g else p[lo:hi][:, [0, 2]].mean(axis=0)
+
+
+def spans(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray, reach: np.ndarray
+          ) -> list[tuple[int, int, np.ndarray]]:
+    """(lo, hi, pin XZ) of every contact span of one joint's track p [N, 3] (frame order),
+    cut where the pin is out of reach: for the first frame k of a span with
+    ``|(pin.x, p[k].y, pin.z) - hip[k]| > reach[k]``, the span lo..hi becomes lo..k and
+    k + 2 BLEND..hi, with k = (lo + hi) // 2 when that frame is lo; each part (with its
+    own pin) is checked again. A one-frame span is its own pin, always in reach."""
+    out = []
+    todo = list(reversed(runs(contact > CONTACT_ON)))
+    while todo:
+        lo, hi = todo.pop()
+        if lo >= hi:
+            continue
+        pin = _pin(p, given, lo, hi)
+        far = [t for t in range(lo, hi)
+               if np.linalg.norm(np.array([pin[0], p[t, 1], pin[1]]) - hip[t], axis=-1) > reach[t]]
+        if not far:
+            out.append((lo, hi, pin))
+        else:  # out of reach already at its first frame: the span is too long, halve it
+            k = far[0] if far[0] > lo else (lo + hi) // 2
+            todo += [(k + 2 * BLEND, hi), (lo, k)]
+    return out
+
+
+def lock_targets(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray, reach: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray]:
     """(weight [N], XZ displacement [N, 2]) for one joint's track p [N, 3] and its contact
-    channel [N] (steps 1-4 before the ankle/foot coupling)."""
+    channel [N] (steps 1-4 before the ankle/foot coupling); ``hip`` [N, 3] and ``reach``
+    [N] for the reach rule of step 2."""
     n = len(p)
     w = np.zeros(n)
     pin = np.zeros((n, 2))
     dist = np.full(n, np.inf)  # distance (frames) to the span that set w
-    for lo, hi in runs(contact > CONTACT_ON):
-        g = [t for t in range(lo, hi) if given[t]]
-        target = p[g[0], [0, 2]] if g else p[lo:hi][:, [0, 2]].mean(axis=0)
+    for lo, hi, target in spans(p, contact, given, hip, reach):
         for t in range(max(0, lo - BLEND), min(n, hi + BLEND)):
             d = 0 if lo <= t < hi else (lo - t if t < lo else t - hi + 1)
             if d < dist[t]:
@@ -90,8 +126,9 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
     given = np.asarray(given, dtype=bool)
     lengths = np.asarray(lengths, dtype=np.float64)
     for hip, knee, ankle, foot, ca, cf in LEGS:
-        wa, da = lock_targets(out[:, ankle], contact[:, ca], given)
-        wf, df = lock_targets(out[:, foot], contact[:, cf], given)
+        leg = lengths[:, knee] + lengths[:, ankle]
+        wa, da = lock_targets(out[:, ankle], contact[:, ca], given, out[:, hip], leg)
+        wf, df = lock_targets(out[:, foot], contact[:, cf], given, out[:, hip], leg + lengths[:, foot])
         for t in np.nonzero((wa > 0) | (wf > 0))[0]:
             ta = out[t, ankle].copy()
             tf = out[t, foot].copy()

@@ -3,7 +3,7 @@ order (docs/contract.md section 7).
 
 1. ``pmg.decode``: root yaw, XZ and height from the velocity channels, anchored to the
    given frames; joints from ric;
-2. ``pmg.skeleton``: IK to bone directions, FK on the keyframes' bone lengths (the
+2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while the contact channels say so (``foot_lock``);
 4. given frames are set to the given poses exactly (the stages above reproduce them to
@@ -26,6 +26,7 @@ from .motion import PMG_CONTACT, CanonicalTransform, output_placement
 class Output:
     joints: np.ndarray  # f32 [N, 22, 3] world space (rows outside `known` are 0)
     rotations: np.ndarray  # f32 [N, 22, 4] (w, x, y, z), pmg.skeleton's layout
+    offsets: np.ndarray  # f32 [N, 22, 3] the skeleton of each frame (pmg.skeleton's layout)
     placement: CanonicalTransform  # joints = placement.invert(canonical joints)
 
 
@@ -33,20 +34,26 @@ def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | Non
                      foot_lock: bool = True) -> np.ndarray:
     """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-4);
     rows outside ``known`` are 0."""
+    return _canonical(raw, given, known, foot_lock)[0]
+
+
+def _canonical(raw, given, known, foot_lock) -> tuple[np.ndarray, np.ndarray]:
+    """(canonical joints [N, 22, 3], offsets [N, 22, 3]), float64."""
     raw = np.asarray(raw, dtype=np.float64)
     n = len(raw)
     given = np.asarray(given, dtype=bool).reshape(n)
     known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
     decoded = decode.decode_joints(raw, given, known)
-    lengths = skeleton.frame_bone_lengths(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
+    offsets = skeleton.frame_offsets(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
+    lengths = skeleton.bone_lengths(offsets)
     out = np.zeros_like(decoded)
     for lo, hi in decode.runs(known):
-        p, _ = skeleton.rebuild(decoded[lo:hi], lengths[lo:hi])
+        p, _ = skeleton.rebuild(decoded[lo:hi], offsets[lo:hi])
         if foot_lock:
             p = footlock.lock_feet(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi])
         out[lo:hi] = p
     out[given] = decoded[given]
-    return out
+    return out, offsets
 
 
 def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
@@ -56,7 +63,7 @@ def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
     keyframes' canonical transform; ``placement`` (when known, e.g. from an earlier stage)
     overrides the one derived here (with no given frame it is fixed by frame 0)."""
     given = np.asarray(given, dtype=bool)
-    canon = canonical_joints(raw, given, known, foot_lock)
+    canon, offsets = _canonical(raw, given, known, foot_lock)
     if placement is None:
         placement = output_placement(transform, bool(given.any()), canon[0].astype(np.float32))
     world = placement.invert(canon).astype(np.float64)
@@ -66,4 +73,5 @@ def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
     rot[..., 0] = 1.0
     rot[known_m] = skeleton.inverse_kinematics(world[known_m])
     world[~known_m] = 0.0
-    return Output(joints=world.astype(np.float32), rotations=rot.astype(np.float32), placement=placement)
+    return Output(joints=world.astype(np.float32), rotations=rot.astype(np.float32),
+                  offsets=offsets.astype(np.float32), placement=placement)

@@ -10,6 +10,7 @@ from pmg import decode, footlock, skeleton
 from pmg.data import synth_clip
 from pmg.motion import PMG_DIM, REFERENCE_BONE_LENGTHS, bone_lengths, keyframe_raw267
 from pmg.output import canonical_joints
+from shared_folder import SHARED
 
 
 def _pose(seed: int = 4, frame: int = 10) -> np.ndarray:
@@ -95,39 +96,69 @@ def test_known_runs_are_decoded_from_their_own_given_frame():
         decode.decode_root(raw, given, np.zeros(n, bool))
 
 
-def test_fk_of_ik_gives_back_a_rigid_pose():
+def test_fk_of_ik_gives_back_any_pose_on_its_own_offsets():
     joints, _ = synth_clip("walk", 40, np.random.default_rng(1))
-    p = joints.astype(np.float64)
-    lens = bone_lengths(p)
+    rng = np.random.default_rng(2)
+    p = joints.astype(np.float64) + rng.normal(0, 0.02, joints.shape)  # not rigid at all
     q = skeleton.inverse_kinematics(p)
     np.testing.assert_allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-12)
-    np.testing.assert_allclose(skeleton.forward_kinematics(q, p[:, 0], lens), p, atol=1e-9)
-    # the root rotation is a yaw, and joint 0's quaternion turns +Z to the body's forward
-    assert np.allclose(q[:, 0, [1, 3]], 0.0)
+    offsets = np.stack([skeleton.skeleton_offsets(f) for f in p])
+    np.testing.assert_allclose(skeleton.forward_kinematics(q, p[:, 0], offsets), p, atol=1e-9)
+    # joints without a child keep their parent's rotation
+    for leaf in (10, 11, 15, 20, 21):
+        np.testing.assert_allclose(np.abs(q[:, leaf, 0]), 1.0, atol=1e-12)
 
 
-def test_rebuild_fixes_the_bone_lengths_and_keeps_the_directions():
+def test_rest_pose_is_a_t_pose_facing_plus_z_with_identity_rotations():
+    ident = np.tile([1.0, 0.0, 0.0, 0.0], (1, 22, 1))
+    rest = skeleton.forward_kinematics(ident, np.zeros((1, 3)), skeleton.REFERENCE_SKELETON)[0]
+    assert rest[4, 1] < rest[1, 1] and rest[7, 1] < rest[4, 1]  # legs down
+    assert rest[15, 1] > rest[12, 1] > rest[9, 1] > rest[0, 1]  # spine, neck, head up
+    assert rest[20, 0] > rest[18, 0] > rest[16, 0] > 0 > rest[17, 0] > rest[19, 0] > rest[21, 0]  # arms out
+    assert rest[10, 2] > rest[7, 2]  # feet forward
+    np.testing.assert_allclose(skeleton.inverse_kinematics(rest[None]), ident, atol=1e-12)
+
+
+def test_rebuild_makes_pelvis_and_chest_rigid_and_keeps_the_bone_directions():
     rng = np.random.default_rng(0)
     p = np.repeat(_pose()[None], 8, axis=0) + rng.normal(0, 0.02, (8, 22, 3))  # stretchy bones
-    lens = np.broadcast_to(REFERENCE_BONE_LENGTHS, (8, 22))
-    out, _ = skeleton.rebuild(p, lens)
-    np.testing.assert_allclose(bone_lengths(out)[:, 1:], lens[:, 1:], atol=1e-9)
+    off = np.broadcast_to(skeleton.REFERENCE_SKELETON, (8, 22, 3))
+    out, _ = skeleton.rebuild(p, off)
+    ref_lengths = skeleton.bone_lengths(skeleton.REFERENCE_SKELETON)
+    np.testing.assert_allclose(ref_lengths, REFERENCE_BONE_LENGTHS, atol=1e-4)
+    np.testing.assert_allclose(bone_lengths(out), np.broadcast_to(ref_lengths, (8, 22)), atol=1e-9)
+    for t in range(8):  # every frame has the reference skeleton's offsets, bodies included
+        np.testing.assert_allclose(skeleton.skeleton_offsets(out[t]), skeleton.REFERENCE_SKELETON, atol=1e-9)
     from pmg.motion import PARENTS
 
     for j in range(1, 22):
+        if j in skeleton.BODY_CHILDREN:
+            continue
         a = out[:, j] - out[:, PARENTS[j]]
         b = p[:, j] - p[:, PARENTS[j]]
         cos = np.sum(a * b, -1) / np.linalg.norm(a, axis=-1) / np.linalg.norm(b, axis=-1)
         assert cos.min() > 1 - 1e-9
 
 
-def test_bone_lengths_follow_the_keyframes():
+GOLDEN_JOINTS = SHARED / "data" / "humanml3d" / "HumanML3D" / "new_joints" / "012314.npy"
+
+
+@pytest.mark.skipif(not GOLDEN_JOINTS.is_file(), reason=f"golden clip not found: {GOLDEN_JOINTS}")
+def test_reference_skeleton_is_the_golden_clips():
+    p = np.load(GOLDEN_JOINTS).astype(np.float64)
+    for t in (0, 60, 169):  # HumanML3D's pelvis and chest are rigid bodies: one skeleton for all frames
+        np.testing.assert_allclose(skeleton.skeleton_offsets(p[t]), skeleton.REFERENCE_SKELETON, atol=2e-5)
+
+
+def test_offsets_follow_the_keyframes():
     a, b = _pose(), _pose() * 1.1
-    lens = skeleton.frame_bone_lengths(11, [(2, a), (8, b)])
-    np.testing.assert_allclose(lens[0], bone_lengths(a))
-    np.testing.assert_allclose(lens[5], 0.5 * (bone_lengths(a) + bone_lengths(b)))
-    np.testing.assert_allclose(lens[10], bone_lengths(b))
-    np.testing.assert_allclose(skeleton.frame_bone_lengths(3, [])[1], REFERENCE_BONE_LENGTHS)
+    off = skeleton.frame_offsets(11, [(2, a), (8, b)])
+    oa, ob = skeleton.skeleton_offsets(a), skeleton.skeleton_offsets(b)
+    np.testing.assert_allclose(off[0], oa)
+    np.testing.assert_allclose(off[5], 0.5 * (oa + ob))
+    np.testing.assert_allclose(off[10], ob)
+    np.testing.assert_allclose(skeleton.bone_lengths(oa), bone_lengths(a), atol=1e-12)
+    np.testing.assert_allclose(skeleton.frame_offsets(3, [])[1], skeleton.REFERENCE_SKELETON)
 
 
 def test_two_bone_ik_keeps_the_lengths_and_reaches_the_target():
@@ -186,3 +217,55 @@ def test_output_meets_keyframes_and_is_rigid():
         np.testing.assert_allclose(out[f], joints[f], atol=1e-5)
     lens = bone_lengths(out)[:, 1:]
     np.testing.assert_allclose(lens, np.repeat(bone_lengths(joints[3])[None, 1:], n, 0), atol=1e-5)
+
+
+def test_pose_anchoring_runs_into_the_keyframes_and_fades():
+    rng = np.random.default_rng(5)
+    n = 40
+    ric = rng.normal(0, 0.3, (n, 21, 3))
+    given = np.zeros(n, bool)
+    given[[5, 12, 35]] = True
+    out = decode.anchor_poses(ric, given)
+    np.testing.assert_array_equal(out[given], ric[given])  # given frames untouched
+    # the neighbour after 12 and after 35 (no other given frame in reach) moves by 9/10 of
+    # the mismatch; between 5 and 12 (7 apart) the two weights are linear and sum to 1
+    for a in (12, 35):
+        np.testing.assert_allclose(out[a + 1] - ric[a + 1], 0.9 * (ric[a] - ric[a + 1]), atol=1e-12)
+    e5, e12 = ric[5] - ric[6], ric[12] - ric[13]
+    np.testing.assert_allclose(out[9] - ric[9], (3 / 7) * e5 + (4 / 7) * e12, atol=1e-12)
+    # beyond FADE frames from every given frame nothing moves
+    far = [t for t in range(n) if min(abs(t - a) for a in (5, 12, 35)) >= decode.FADE]
+    assert far and np.array_equal(out[far], ric[far])
+    # a pose that does not move becomes the linear interpolation of two near keyframes
+    still = np.repeat(ric[:1], n, axis=0)
+    still[5], still[12] = ric[5], ric[12]
+    g2 = np.isin(np.arange(n), [5, 12])
+    lerp = still.copy()
+    for t in range(6, 12):
+        s = (t - 5) / 7
+        lerp[t] = (1 - s) * ric[5] + s * ric[12]
+    np.testing.assert_allclose(decode.anchor_poses(still, g2)[6:12], lerp[6:12], atol=1e-12)
+
+
+def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():
+    """Contact all along while the whole body glides 2 m: a pin held for the whole span
+    would drag the leg out straight behind the hip; the reach rule cuts the span."""
+    n = 60
+    pose = _pose()
+    p = np.repeat(pose[None], n, axis=0)
+    p[..., 2] += np.linspace(0.0, 2.0, n)[:, None]
+    off = np.broadcast_to(skeleton.skeleton_offsets(pose), (n, 22, 3))
+    lengths = skeleton.bone_lengths(off)
+    p, _ = skeleton.rebuild(p, off)
+    out = footlock.lock_feet(p, np.ones((n, 4)), np.zeros(n, bool), lengths)
+    for hip, knee, ankle, foot in ((1, 4, 7, 10), (2, 5, 8, 11)):
+        reach = lengths[:, knee] + lengths[:, ankle]
+        d = np.linalg.norm(out[:, ankle] - out[:, hip], axis=-1)
+        assert d.max() <= reach.max() * (1 - 1e-7)
+        # the ankle never ends up far behind the hip (the span's pin is let go)
+        assert (out[:, hip, 2] - out[:, ankle, 2]).max() < 0.8 * reach.max()
+        # what is left of the span still pins the ankle: it does not slide inside a part
+        parts = footlock.spans(p[:, ankle], np.ones(n), np.zeros(n, bool), p[:, hip], reach)
+        assert len(parts) > 1
+        for lo, hi, pin in parts:
+            np.testing.assert_allclose(out[lo:hi, ankle][:, [0, 2]], np.broadcast_to(pin, (hi - lo, 2)), atol=1e-6)

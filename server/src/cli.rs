@@ -4,7 +4,7 @@
 
 use crate::api::auth::ApiKey;
 use crate::api::error::ApiError;
-use crate::api::types::GenerateResponse;
+use crate::api::types::{sample_file, GenerateResponse};
 use crate::api::validate::{self, Limits};
 use crate::api::{ApiConfig, Server, DEFAULT_BODY_LIMIT};
 use crate::backend::Device;
@@ -128,6 +128,9 @@ pub struct ServeArgs {
     /// Skip the warmup generation before readiness.
     #[arg(long, env = "PMG_NO_WARMUP")]
     pub no_warmup: bool,
+    /// Do not serve the web studio at `/` (then `/` is a JSON 404).
+    #[arg(long, env = "PMG_NO_STUDIO")]
+    pub no_studio: bool,
 }
 
 #[derive(Debug, Args)]
@@ -166,10 +169,15 @@ pub struct GenerateArgs {
     /// default a planted foot is pinned so it does not slide.
     #[arg(long, env = "PMG_NO_FOOT_LOCK")]
     pub no_foot_lock: bool,
-    /// Output file: `.npy` writes joints as f32 [T, 22, 3] ([S, T, 22, 3] for
-    /// several samples); anything else the response JSON of POST /v1/generate.
+    /// Output file: `.bvh` a BVH file, `.glb` a binary glTF file (one sample each);
+    /// `.npy` joints as f32 [T, 22, 3] ([S, T, 22, 3] for several samples); anything
+    /// else the response JSON of POST /v1/generate.
     #[arg(long, env = "PMG_OUT")]
     pub out: PathBuf,
+    /// With `--out FILE.glb`: the joints' node hierarchy only, without skin and mesh
+    /// (the `glb_bones` format).
+    #[arg(long, env = "PMG_BONES_ONLY")]
+    pub bones_only: bool,
 }
 
 /// Why a command failed; `exit_code` tells a bad input (2) from a failure (1).
@@ -286,6 +294,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
         queue_capacity: args.queue_capacity,
         api_key,
         cors_origins: args.cors_origins.clone(),
+        studio: !args.no_studio,
     };
     if config.api_key.is_some() {
         tracing::info!("API key required on /v1/* and pmg.v1.MotionGenerator");
@@ -393,6 +402,16 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
         Some(path) => Some(read_keyframes(path)?),
         None => None,
     };
+    let file_format = out_file_format(&args.out, args.bones_only)?;
+    if file_format.is_some() && args.samples.is_some_and(|n| n != 1) {
+        return Err(CliError::Invalid(ApiError::invalid(
+            "samples",
+            format!(
+                "--out {} holds one motion: --samples must be 1 (write JSON for several)",
+                args.out.display()
+            ),
+        )));
+    }
     let bundle = Arc::new(load_bundle(&args.model)?);
     let limits = Limits::of(&bundle);
     let frames = args
@@ -409,7 +428,10 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
         ("guidance", args.guidance.map(Into::into)),
         ("seed", args.seed.map(Into::into)),
         ("samples", args.samples.map(Into::into)),
-        ("formats", formats(args.features, args.rotations)),
+        (
+            "formats",
+            formats(args.features, args.rotations, file_format),
+        ),
         ("foot_lock", args.no_foot_lock.then_some(false.into())),
     ];
     for (name, value) in fields {
@@ -420,7 +442,7 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
     let parsed = validate::parse_json(body.to_string().as_bytes()).map_err(CliError::Invalid)?;
     let validated = validate::validate(parsed, &limits, validate::bundle_tokenizer(&bundle))
         .map_err(CliError::Invalid)?;
-    let (want_joints, frames) = (validated.want_joints, validated.request.frames);
+    let (formats, frames) = (validated.formats, validated.request.frames);
     let samples = validated.request.samples;
 
     let handle = Engine::start(bundle.clone(), engine_config(&args.model, 1, 1))
@@ -433,14 +455,19 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
     let total_ms = result.timings.total_ms;
 
     let fps = bundle.manifest.motion.fps;
-    if args
+    if let Some(format) = file_format {
+        let bytes = sample_file(&result.samples[0], format, fps).map_err(CliError::Failed)?;
+        std::fs::write(&args.out, bytes)
+            .map_err(|e| CliError::Failed(format!("cannot write {}: {e}", args.out.display())))?;
+    } else if args
         .out
         .extension()
         .is_some_and(|e| e.eq_ignore_ascii_case("npy"))
     {
         write_npy(&args.out, &result).map_err(failed("cannot write the .npy file"))?;
     } else {
-        let response = GenerateResponse::new(result, fps, frames, want_joints);
+        let response =
+            GenerateResponse::new(result, fps, frames, &formats).map_err(CliError::Failed)?;
         let json = serde_json::to_vec(&response).map_err(|e| CliError::Failed(e.to_string()))?;
         std::fs::write(&args.out, json)
             .map_err(|e| CliError::Failed(format!("cannot write {}: {e}", args.out.display())))?;
@@ -454,15 +481,32 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
 
 /// The request's `formats` for the output flags: joints, plus what they add (none: the
 /// default, joints only).
-fn formats(features: bool, rotations: bool) -> Option<serde_json::Value> {
+fn formats(features: bool, rotations: bool, file: Option<&str>) -> Option<serde_json::Value> {
     let extra: Vec<&str> = [(features, "features"), (rotations, "rotations")]
         .into_iter()
         .filter_map(|(on, name)| on.then_some(name))
+        .chain(file)
         .collect();
     (!extra.is_empty()).then(|| {
         let all: Vec<&str> = std::iter::once("joints").chain(extra).collect();
         serde_json::json!(all)
     })
+}
+
+/// The file format `--out` asks for by its extension (`.bvh`, `.glb`), if any.
+fn out_file_format(out: &Path, bones_only: bool) -> Result<Option<&'static str>, CliError> {
+    let ext = out
+        .extension()
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match ext.as_deref() {
+        Some("bvh") if !bones_only => Ok(Some("bvh")),
+        Some("glb") => Ok(Some(if bones_only { "glb_bones" } else { "glb" })),
+        _ if bones_only => Err(CliError::Invalid(ApiError::invalid(
+            "bones_only",
+            format!("--bones-only needs --out FILE.glb, got {}", out.display()),
+        ))),
+        _ => Ok(None),
+    }
 }
 
 /// Reads a keyframes file: a JSON array, or an object with a "keyframes" array.
@@ -596,11 +640,13 @@ mod tests {
             "--api-key",
             "k",
             "--no-warmup",
+            "--no-studio",
         ])
         .unwrap();
         let Command::Serve(s) = cli.command else {
             panic!("not serve")
         };
+        assert!(s.no_studio);
         assert_eq!((s.max_batch_frames, s.max_queue_delay_ms), (4096, 15));
         assert_eq!(s.model.device, Device::Cuda { device_id: 1 });
         assert_eq!(s.cors_origins, ["https://a.example", "https://b.example"]);
@@ -613,7 +659,7 @@ mod tests {
         };
         assert_eq!((d.max_batch_frames, d.max_queue_delay_ms), (0, 0));
         assert_eq!(d.model.device, Device::Cpu);
-        assert!(d.cors_origins.is_empty() && !d.no_warmup);
+        assert!(d.cors_origins.is_empty() && !d.no_warmup && !d.no_studio);
         assert!(Cli::try_parse_from(["pmg", "serve", "--bundle", "b", "--device", "tpu"]).is_err());
     }
 

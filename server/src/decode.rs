@@ -18,7 +18,11 @@
 //!   given frames: linear between two, held beyond the first and the last (the mismatch
 //!   is mostly the user's character against the reference skeleton: a taller one keeps
 //!   its feet on the floor only if the shift stays);
-//! - with no given frame, frame 0 is at the XZ origin with yaw 0.
+//! - with no given frame, frame 0 is at the XZ origin with yaw 0;
+//! - the root-relative pose (ric) of generated frames is moved by each given frame's
+//!   mismatch (its pose minus its nearest generated neighbour's), fading out over
+//!   `FADE` frames (or linearly to a nearer given frame), so that the motion runs into
+//!   each keyframe instead of jumping to it.
 //!
 //! A given frame's velocity and height dims are not part of what it carries, so it
 //! uses those of its nearest generated neighbour (the next frame first). `known`
@@ -41,6 +45,71 @@ pub const ROOT_HEIGHT: usize = 7;
 pub const HEIGHT_SMOOTH: usize = 2;
 /// First dim of ric (joints 1..21, 3 each).
 const RIC: usize = 8;
+/// Frames over which a keyframe's pose mismatch fades out (0.5 s at 20 fps).
+pub const FADE: usize = 10;
+
+/// Root-relative poses (ric, joints 1..21) of one frame, f64.
+type Ric = [[f64; 3]; JOINTS - 1];
+
+fn ric_of(raw: &[f32], t: usize) -> Ric {
+    std::array::from_fn(|j| std::array::from_fn(|c| at(raw, t, RIC + 3 * j + c)))
+}
+
+/// The ric of every frame with each run's generated frames moved by its given frames'
+/// mismatches (`pmg.decode.anchor_poses`): weight `1 - |t - a| / L` clipped at 0, `L` =
+/// `FADE` or the distance to the next / previous given frame when that is nearer.
+fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
+    let mut ric: Vec<Ric> = (0..given.len()).map(|t| ric_of(raw, t)).collect();
+    for (lo, hi) in runs(known) {
+        let anchors: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
+        let err: Vec<Ric> = anchors
+            .iter()
+            .map(|&a| {
+                let nb = if a + 1 < hi && !given[a + 1] {
+                    Some(a + 1)
+                } else if a > lo && !given[a - 1] {
+                    Some(a - 1)
+                } else {
+                    None
+                };
+                match nb {
+                    Some(nb) => std::array::from_fn(|j| {
+                        std::array::from_fn(|c| ric[a][j][c] - ric[nb][j][c])
+                    }),
+                    None => [[0.0; 3]; JOINTS - 1],
+                }
+            })
+            .collect();
+        for t in (lo..hi).filter(|&t| !given[t]) {
+            let mut corr = [[0.0f64; 3]; JOINTS - 1];
+            for (i, &a) in anchors.iter().enumerate() {
+                let after = anchors.get(i + 1).map_or(FADE, |&b| FADE.min(b - a));
+                let before = if i > 0 {
+                    FADE.min(a - anchors[i - 1])
+                } else {
+                    FADE
+                };
+                let w = if t >= a {
+                    1.0 - (t - a) as f64 / after as f64
+                } else {
+                    1.0 - (a - t) as f64 / before as f64
+                };
+                let w = w.clamp(0.0, 1.0);
+                for (cj, ej) in corr.iter_mut().zip(&err[i]) {
+                    for (c, e) in cj.iter_mut().zip(ej) {
+                        *c += w * e;
+                    }
+                }
+            }
+            for (rj, cj) in ric[t].iter_mut().zip(&corr) {
+                for (r, c) in rj.iter_mut().zip(cj) {
+                    *r += c;
+                }
+            }
+        }
+    }
+    ric
+}
 
 /// `a` wrapped into `[-pi, pi)` (floored modulo, as Python's `%`).
 pub fn wrap(a: f64) -> f64 {
@@ -246,6 +315,7 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
 /// root and ric); frames outside `known` are 0.
 pub fn decode_joints(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Joints> {
     let r = decode_root(raw, given, known);
+    let ric = anchored_ric(raw, given, known);
     (0..given.len())
         .map(|t| {
             if !known[t] {
@@ -257,9 +327,8 @@ pub fn decode_joints(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Joints>
             let (phi, root, shift) = (r.phi[t], r.root[t], r.shift[t]);
             let mut out = [[0.0; 3]; JOINTS];
             out[0] = root;
-            for (j, o) in out.iter_mut().enumerate().skip(1) {
-                let d = RIC + 3 * (j - 1);
-                let p = rot_y([at(raw, t, d), at(raw, t, d + 1), at(raw, t, d + 2)], phi);
+            for (o, q) in out.iter_mut().skip(1).zip(&ric[t]) {
+                let p = rot_y(*q, phi);
                 *o = [p[0] + root[0], p[1] + shift, p[2] + root[2]];
             }
             out

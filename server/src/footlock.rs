@@ -1,13 +1,19 @@
 //! Foot locking (docs/contract.md section 7, step 3; the Python reference is
 //! `models/pmg/footlock.py`): a foot the model says is in contact stays where it was
-//! planted.
+//! planted (unless the body moves too far away from it).
 //!
 //! The model's foot-contact channels (dims 263..267: left ankle, left foot, right
 //! ankle, right foot; 1 = contact) mark when a joint is on the floor, yet the positions
 //! it outputs still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
 //! contact spans are the runs of frames whose channel is > [`CONTACT_ON`]; each span
 //! pins the joint's XZ at its position at the span's first given frame (so a keyframe
-//! never moves), else at its mean over the span; the pin's weight is 1 inside a span
+//! never moves), else at its mean over the span. A pin the leg cannot reach from the
+//! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
+//! foot bone for the ball of the foot) ends the span before k, and the rest becomes a
+//! new span from k + 2 [`BLEND`] (a span out of reach at its first frame is halved):
+//! where keyframes carry the body away over a planted
+//! foot, the foot lets go instead of dragging the leg out straight behind it. The
+//! pin's weight is 1 inside a span
 //! and falls linearly to 0 over [`BLEND`] frames on either side, and is 0 at every
 //! given frame. An ankle that is not pinned follows its pinned ball of the foot and
 //! the other way round, so the foot moves as one. Two-bone IK then puts the ankle on
@@ -30,25 +36,68 @@ pub const REACH: f64 = 1.0 - 1e-6;
 pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
     [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
 
+/// A span's pin: the XZ at its first given frame, else the mean XZ over it.
+fn pin_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> [f64; 2] {
+    match (lo..hi).find(|&t| given[t]) {
+        Some(g) => [p[g][0], p[g][2]],
+        None => {
+            let (sx, sz) = p[lo..hi]
+                .iter()
+                .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
+            let k = (hi - lo) as f64;
+            [sx / k, sz / k]
+        }
+    }
+}
+
+/// `(lo, hi, pin)` of every contact span of one joint's track, in frame order, cut
+/// where the pin is out of the leg's reach from the hip (`pmg.footlock.spans`): at the
+/// first such frame k the span lo..hi becomes lo..k and k + 2 BLEND..hi (k = the
+/// middle frame when it is lo), each part checked again with its own pin.
+pub fn spans(
+    p: &[[f64; 3]],
+    contact: &[f64],
+    given: &[bool],
+    hip: &[[f64; 3]],
+    reach: &[f64],
+) -> Vec<(usize, usize, [f64; 2])> {
+    let on: Vec<bool> = contact.iter().map(|&c| c > CONTACT_ON).collect();
+    let mut todo: Vec<(usize, usize)> = runs(&on).into_iter().rev().collect();
+    let mut out = Vec::new();
+    while let Some((lo, hi)) = todo.pop() {
+        if lo >= hi {
+            continue;
+        }
+        let pin = pin_of(p, given, lo, hi);
+        let far = (lo..hi).find(|&t| norm(sub([pin[0], p[t][1], pin[1]], hip[t])) > reach[t]);
+        match far {
+            None => out.push((lo, hi, pin)),
+            Some(k) => {
+                // out of reach at its first frame: the span is too long, halve it
+                let k = if k > lo { k } else { (lo + hi) / 2 };
+                todo.push((k + 2 * BLEND, hi));
+                todo.push((lo, k));
+            }
+        }
+    }
+    out
+}
+
 /// `(weight, XZ displacement)` per frame for one joint's track `p` and its contact
-/// channel: the pins before the ankle/foot coupling.
-pub fn lock_targets(p: &[[f64; 3]], contact: &[f64], given: &[bool]) -> (Vec<f64>, Vec<[f64; 2]>) {
+/// channel: the pins before the ankle/foot coupling; `hip` and `reach` for the reach
+/// rule of `spans`.
+pub fn lock_targets(
+    p: &[[f64; 3]],
+    contact: &[f64],
+    given: &[bool],
+    hip: &[[f64; 3]],
+    reach: &[f64],
+) -> (Vec<f64>, Vec<[f64; 2]>) {
     let n = p.len();
     let mut w = vec![0.0f64; n];
     let mut pin = vec![[0.0f64; 2]; n];
     let mut dist = vec![usize::MAX; n]; // distance (frames) to the span that set w
-    let on: Vec<bool> = contact.iter().map(|&c| c > CONTACT_ON).collect();
-    for (lo, hi) in runs(&on) {
-        let target = match (lo..hi).find(|&t| given[t]) {
-            Some(g) => [p[g][0], p[g][2]],
-            None => {
-                let (sx, sz) = p[lo..hi]
-                    .iter()
-                    .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
-                let k = (hi - lo) as f64;
-                [sx / k, sz / k]
-            }
-        };
+    for (lo, hi, target) in spans(p, contact, given, hip, reach) {
         for t in lo.saturating_sub(BLEND)..(hi + BLEND).min(n) {
             let d = if t < lo {
                 lo - t
@@ -120,7 +169,8 @@ pub fn two_bone_ik(
 }
 
 /// Joints with the feet locked (module doc). `contact[t]`: the 4 raw contact channels
-/// of frame t; `lengths[t]`: its bone lengths.
+/// of frame t; `lengths[t]`: its bone lengths (those of its offsets,
+/// [`skeleton::bone_lengths`](crate::skeleton::bone_lengths)).
 pub fn lock_feet(
     joints: &[Joints],
     contact: &[[f64; 4]],
@@ -131,8 +181,11 @@ pub fn lock_feet(
     for (hip, knee, ankle, foot, ca, cf) in LEGS {
         let track = |j: usize, out: &[Joints]| out.iter().map(|p| p[j]).collect::<Vec<_>>();
         let channel = |c: usize| contact.iter().map(|k| k[c]).collect::<Vec<_>>();
-        let (wa, da) = lock_targets(&track(ankle, &out), &channel(ca), given);
-        let (wf, df) = lock_targets(&track(foot, &out), &channel(cf), given);
+        let hips = track(hip, &out);
+        let leg: Vec<f64> = lengths.iter().map(|l| l[knee] + l[ankle]).collect();
+        let leg_foot: Vec<f64> = lengths.iter().zip(&leg).map(|(l, r)| r + l[foot]).collect();
+        let (wa, da) = lock_targets(&track(ankle, &out), &channel(ca), given, &hips, &leg);
+        let (wf, df) = lock_targets(&track(foot, &out), &channel(cf), given, &hips, &leg_foot);
         for (t, p) in out.iter_mut().enumerate() {
             if wa[t] <= 0.0 && wf[t] <= 0.0 {
                 continue;
@@ -162,16 +215,18 @@ mod tests {
     use super::*;
     use crate::skeleton::tests::rigid_pose;
     use crate::skeleton::{
-        bone_lengths, forward_kinematics, inverse_kinematics, PARENTS, REFERENCE_BONE_LENGTHS,
+        bone_lengths, forward_kinematics, inverse_kinematics, pose_bone_lengths, PARENTS,
+        REFERENCE_SKELETON,
     };
 
-    /// The test pose of the skeleton tests, its left knee bent 0.6 rad (the leg can reach).
+    /// The test pose of the skeleton tests, its left thigh forward 0.3 rad and knee bent
+    /// 0.6 rad (the leg can reach).
     fn bent_pose(at: [f64; 3]) -> Joints {
         let mut q = inverse_kinematics(&rigid_pose(0.0, at));
         let about_x = |a: f64| [(0.5 * a).cos(), (0.5 * a).sin(), 0.0, 0.0];
-        q[4] = about_x(-0.3);
-        q[7] = about_x(0.6);
-        forward_kinematics(&q, at, &REFERENCE_BONE_LENGTHS)
+        q[1] = about_x(-0.3); // the hip's rotation turns the thigh
+        q[4] = about_x(0.6); // the knee's the shin
+        forward_kinematics(&q, at, &REFERENCE_SKELETON)
     }
 
     #[test]
@@ -202,7 +257,9 @@ mod tests {
         let mut contact = vec![0.0; n];
         contact[4..7].fill(1.0);
         let mut given = vec![false; n];
-        let (w, d) = lock_targets(&p, &contact, &given);
+        let hip = vec![[0.5, 0.9, 0.0]; n];
+        let reach = vec![1.0; n];
+        let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
         assert_eq!(&w[4..7], &[1.0, 1.0, 1.0]);
         assert_eq!(w[3], 0.75);
         assert_eq!(w[7], 0.75);
@@ -214,7 +271,7 @@ mod tests {
         assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
         // a given frame inside the span: the pin is there, and it does not move
         given[5] = true;
-        let (w, d) = lock_targets(&p, &contact, &given);
+        let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
         assert_eq!(w[5], 0.0);
         assert_eq!(d[5], [0.0, 0.0]);
         assert!((p[4][0] + d[4][0] - 0.5).abs() < 1e-12);
@@ -222,9 +279,39 @@ mod tests {
     }
 
     #[test]
+    fn a_pin_out_of_reach_ends_its_span_and_the_rest_is_pinned_again() {
+        // The foot glides 0.1 m a frame under a hip that moves with it; a leg of
+        // reach 0.95 m (hip 0.9 m up) reaches 0.3 m from under the hip.
+        let n = 40;
+        let p: Vec<[f64; 3]> = (0..n).map(|t| [0.1 * t as f64, 0.05, 0.0]).collect();
+        let hip: Vec<[f64; 3]> = p.iter().map(|q| [q[0], 0.9, 0.0]).collect();
+        let contact = vec![1.0; n];
+        let given = vec![false; n];
+        let reach = vec![0.95; n];
+        let s = spans(&p, &contact, &given, &hip, &reach);
+        assert!(s.len() > 2, "{s:?}");
+        for &(lo, hi, pin) in &s {
+            for t in lo..hi {
+                let d = norm(sub([pin[0], p[t][1], pin[1]], hip[t]));
+                assert!(
+                    d <= reach[t],
+                    "frame {t}: pin {pin:?} is {d} m from the hip"
+                );
+            }
+        }
+        for pair in s.windows(2) {
+            assert!(
+                pair[1].0 >= pair[0].1 + 2 * BLEND,
+                "{pair:?}: room to blend out and in"
+            );
+        }
+    }
+
+    #[test]
     fn a_planted_foot_stops_sliding_and_given_frames_never_move() {
         let n = 10;
-        let lens = vec![REFERENCE_BONE_LENGTHS; n];
+        let reference = bone_lengths(&REFERENCE_SKELETON);
+        let lens = vec![reference; n];
         // a pose sliding 2 cm/frame along X
         let joints: Vec<Joints> = (0..n)
             .map(|t| bent_pose([0.02 * t as f64, 0.95, 0.0]))
@@ -249,9 +336,9 @@ mod tests {
                 );
             }
             // bones kept
-            let l = bone_lengths(&out[t]);
+            let l = pose_bone_lengths(&out[t]);
             for j in [4usize, 7, 10] {
-                assert!((l[j] - REFERENCE_BONE_LENGTHS[j]).abs() < 1e-9, "{t} {j}");
+                assert!((l[j] - reference[j]).abs() < 1e-9, "{t} {j}");
             }
             // the right leg and the rest of the body untouched
             for j in (0..22).filter(|j| ![4usize, 7, 10].contains(j)) {

@@ -8,6 +8,7 @@
 //! - `motion`, `partition`, `unipc`, `noise`: the method's host-side math.
 //! - `decode`, `skeleton`, `footlock`, `output`: the output stages, features to the
 //!   joints and rotations a user gets (docs/contract.md section 7).
+//! - `export`: BVH and binary glTF files of a motion (`formats: ["bvh"]`, `["glb"]`).
 //! - `backend`: the ONNX Runtime sessions (text encoder, FSD, denoiser).
 //! - `engine`: the job state machine and the thread that owns the backend.
 //! - `request`: what callers hand the engine and what they get back.
@@ -19,6 +20,7 @@ pub mod bundle;
 pub mod cli;
 pub mod decode;
 pub mod engine;
+pub mod export;
 pub mod footlock;
 pub mod graph;
 pub mod metrics;

@@ -3,17 +3,19 @@
 //!
 //! 1. [`decode`](crate::decode): root yaw, XZ and height from the velocity channels,
 //!    anchored to the given frames; joints from ric;
-//! 2. [`skeleton`](crate::skeleton): IK to bone directions, FK on the keyframes' bone
-//!    lengths (the reference skeleton without keyframes);
+//! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
+//!    offsets (the reference skeleton without keyframes);
 //! 3. [`footlock`](crate::footlock): feet pinned while the contact channels say so
-//!    (the request's `foot_lock`);
+//!    (the request's `foot_lock`), on the bone lengths of those offsets;
 //! 4. given frames set to the given poses exactly (the stages above reproduce them to
 //!    round-off; this makes it exact);
 //! 5. the placement ([`Canonical::placement`]) to world space, and the rotations of the
 //!    final world joints (IK again).
 //!
 //! The engine runs this for the result (every frame) and for each stage event (the
-//! frames obtained so far, `known`), so both go through one function.
+//! frames obtained so far, `known`), so both go through one function. The per-frame
+//! offsets come out with the joints and rotations: with them the rotations rebuild the
+//! joints (FK), which is what a BVH or glTF export needs.
 
 use crate::decode::{self, Joints};
 use crate::footlock;
@@ -31,6 +33,9 @@ pub struct Output {
     pub joints: Vec<Pose>,
     /// Rotations per frame, the layout of [`skeleton`] (identity outside `known`).
     pub rotations: Vec<Rotations>,
+    /// The skeleton of each frame (every frame, `known` or not): per joint its offset
+    /// from its parent in the parent's frame, metres, the layout of [`skeleton`].
+    pub offsets: Vec<[[f32; 3]; JOINTS]>,
     /// The map from canonical to world joints that was used.
     pub placement: Canonical,
 }
@@ -43,17 +48,29 @@ pub fn canonical_joints(
     known: &[bool],
     foot_lock: bool,
 ) -> Vec<Joints> {
+    canonical(raw, given, known, foot_lock).0
+}
+
+/// `(canonical joints, offsets)` per frame: [`canonical_joints`] and the skeleton it
+/// rebuilt them on.
+fn canonical(
+    raw: &[f32],
+    given: &[bool],
+    known: &[bool],
+    foot_lock: bool,
+) -> (Vec<Joints>, Vec<skeleton::Offsets>) {
     let n = given.len();
     let decoded = decode::decode_joints(raw, given, known);
     let keyframes: Vec<(usize, Joints)> = (0..n)
         .filter(|&t| given[t])
         .map(|t| (t, decoded[t]))
         .collect();
-    let lengths = skeleton::frame_bone_lengths(n, &keyframes);
+    let offsets = skeleton::frame_offsets(n, &keyframes);
+    let lengths: Vec<skeleton::Lengths> = offsets.iter().map(skeleton::bone_lengths).collect();
     let mut out = vec![[[0.0; 3]; JOINTS]; n];
     for (lo, hi) in decode::runs(known) {
         let rigid: Vec<Joints> = (lo..hi)
-            .map(|t| skeleton::rebuild(&decoded[t], &lengths[t]).0)
+            .map(|t| skeleton::rebuild(&decoded[t], &offsets[t]).0)
             .collect();
         let run = if foot_lock {
             let contact: Vec<[f64; 4]> = (lo..hi)
@@ -73,7 +90,7 @@ pub fn canonical_joints(
             out[t] = decoded[t];
         }
     }
-    out
+    (out, offsets)
 }
 
 fn to_f32(p: &Joints) -> Pose {
@@ -84,9 +101,9 @@ fn to_f64(p: &Pose) -> Joints {
     std::array::from_fn(|j| [p[j][0] as f64, p[j][1] as f64, p[j][2] as f64])
 }
 
-/// World joints and rotations of raw canonical features `[n * 267]`. `transform` is
-/// the keyframes' canonical transform; `placement`, when given, overrides the one
-/// derived here (with keyframes `transform`; with none, frame 0 of the canonical
+/// World joints, rotations and offsets of raw canonical features `[n * 267]`.
+/// `transform` is the keyframes' canonical transform; `placement`, when given, overrides
+/// the one derived here (with keyframes `transform`; with none, frame 0 of the canonical
 /// joints at the XZ origin facing +Z, so frame 0 must be known then).
 pub fn output(
     raw: &[f32],
@@ -96,7 +113,7 @@ pub fn output(
     foot_lock: bool,
     placement: Option<Canonical>,
 ) -> Output {
-    let canon = canonical_joints(raw, given, known, foot_lock);
+    let (canon, offsets) = canonical(raw, given, known, foot_lock);
     let placement = placement.unwrap_or_else(|| {
         // the first frame as the f32 joints it would be returned as
         let first = canon.first().map(|p| to_f64(&to_f32(p)));
@@ -125,6 +142,7 @@ pub fn output(
     Output {
         joints,
         rotations,
+        offsets: offsets.iter().map(to_f32).collect(),
         placement,
     }
 }
@@ -134,7 +152,9 @@ mod tests {
     use super::*;
     use crate::motion::{raw_frame_from_canonical, GIVEN_MASK};
     use crate::skeleton::tests::rigid_pose;
-    use crate::skeleton::{bone_lengths, forward_kinematics, REFERENCE_BONE_LENGTHS};
+    use crate::skeleton::{
+        bone_lengths, forward_kinematics, pose_bone_lengths, skeleton_offsets, REFERENCE_SKELETON,
+    };
 
     /// Raw features of `n` frames walking +Z at 3 cm/frame with the reference skeleton,
     /// its ric the pose's, contacts off; the given frames carry only their given dims.
@@ -182,14 +202,24 @@ mod tests {
                 let want: Pose = to_f32(&std::array::from_fn(|j| t.to_world(pose[j])));
                 let e = crate::motion::max_joint_error(&out.joints[f], &want);
                 assert!(e < 1e-5, "frame {f}: {e}");
-                let l = bone_lengths(&to_f64(&out.joints[f]));
+                // the keyframes' skeleton (here the reference one) on every frame
+                let off = to_f64(&out.offsets[f]);
+                let l = pose_bone_lengths(&to_f64(&out.joints[f]));
+                let want = bone_lengths(&REFERENCE_SKELETON);
                 for j in 1..JOINTS {
-                    assert!((l[j] - REFERENCE_BONE_LENGTHS[j]).abs() < 1e-5, "{f} {j}");
+                    assert!((l[j] - want[j]).abs() < 1e-5, "{f} {j}");
+                    let d = skeleton::sub(off[j], REFERENCE_SKELETON[j]);
+                    assert!(skeleton::norm(d) < 1e-6, "offset {f} {j}");
                 }
-                // the rotations rebuild the joints
+                let rigid = skeleton_offsets(&to_f64(&out.joints[f]));
+                assert!(rigid
+                    .iter()
+                    .zip(&off)
+                    .all(|(a, b)| skeleton::norm(skeleton::sub(*a, *b)) < 1e-5));
+                // the rotations rebuild the joints on the offsets
                 let q: skeleton::Quats =
                     std::array::from_fn(|j| std::array::from_fn(|i| out.rotations[f][j][i] as f64));
-                let back = forward_kinematics(&q, to_f64(&out.joints[f])[0], &l);
+                let back = forward_kinematics(&q, to_f64(&out.joints[f])[0], &off);
                 let e = crate::motion::max_joint_error(&to_f32(&back), &out.joints[f]);
                 assert!(e < 1e-5, "FK of the rotations, frame {f}: {e}");
             }

@@ -7,9 +7,13 @@
 pub type Pose = [[f32; 3]; 22];
 
 /// Rotations of one pose: per joint a unit quaternion `(w, x, y, z)`; joint 0 the
-/// root's global yaw, every other joint local to its parent's bone (`skeleton`'s
-/// layout, docs/motion.md "Rotations").
+/// pelvis's global rotation, every other joint local to its parent's, each moving its
+/// joint's children (`skeleton`'s layout, docs/motion.md "Rotations").
 pub type Rotations = [[f32; 4]; 22];
+
+/// The skeleton of one frame: per joint its offset from its parent in the parent's
+/// frame, metres (`skeleton`'s layout; joint 0's is unused).
+pub type Offsets = [[f32; 3]; 22];
 
 /// A user's given pose at a frame index (0-based), in the user's world coordinates.
 #[derive(Debug, Clone, PartialEq)]
@@ -69,6 +73,9 @@ pub struct SampleResult {
     pub joints: Vec<Pose>,
     /// Joint rotations per frame, when asked for.
     pub rotations: Option<Vec<Rotations>>,
+    /// The skeleton of each frame, with the rotations (what BVH and glb files are
+    /// written from).
+    pub offsets: Option<Vec<Offsets>>,
     /// `stage_frames[k]` = the frames stage k+1 produced.
     pub stage_frames: Vec<Vec<usize>>,
     pub keyframes: Vec<KeyframeReport>,

@@ -1,7 +1,7 @@
 //! The HTTP API end to end, on in-process servers with the tiny bundle:
 //! response shapes, SSE order and equality with the unary answer, model
-//! info, health, readiness through a shutdown, metrics, the OpenAPI document
-//! and the transport-level errors (404, 413, 415, 429, 503, 504).
+//! info, health, readiness through a shutdown, metrics, the OpenAPI document,
+//! the transport-level errors (404, 413, 415, 429, 503, 504) and the web studio.
 
 mod common;
 
@@ -365,7 +365,7 @@ async fn openapi_documents_what_the_server_accepts() {
     let mut full = request(30);
     full["guidance"] = json!(2.5);
     full["samples"] = json!(1);
-    full["formats"] = json!(["joints", "features", "rotations"]);
+    full["formats"] = json!(["joints", "features", "rotations", "bvh", "glb", "glb_bones"]);
     full["foot_lock"] = json!(false);
     let documented: Vec<&String> = req["properties"].as_object().unwrap().keys().collect();
     let sent: Vec<&String> = full.as_object().unwrap().keys().collect();
@@ -540,4 +540,184 @@ async fn shutdown_drains_in_flight_requests() {
     let (name, data) = rest.last().expect("more events");
     assert_eq!(name, "done", "the in-flight request finished: {data}");
     stopping.await.unwrap().unwrap();
+}
+
+/// The web studio: `/` and its files need no API key (the page asks for it), carry
+/// content types and ETags, and `studio: false` (`--no-studio`) leaves them out.
+#[tokio::test(flavor = "multi_thread")]
+async fn the_studio_is_served_without_the_key_and_can_be_turned_off() {
+    use pmg_server::api::auth::ApiKey;
+    let bundle = common::load_bundle();
+    let keyed = common::start_server(
+        bundle.clone(),
+        ApiConfig {
+            api_key: Some(ApiKey::new("studio-key-1").unwrap()),
+            ..ApiConfig::default()
+        },
+    )
+    .await;
+    let addrs = Addrs::of(&keyed);
+    let page = http().get(addrs.url("/")).send().await.unwrap();
+    assert_eq!(page.status(), StatusCode::OK);
+    assert_eq!(page.headers()["content-type"], "text/html; charset=utf-8");
+    let etag = page.headers()["etag"].clone();
+    assert!(page.text().await.unwrap().contains("studio/studio.js"));
+    for (file, kind) in [
+        ("studio.js", "text/javascript; charset=utf-8"),
+        ("three.module.js", "text/javascript; charset=utf-8"),
+        ("three.core.js", "text/javascript; charset=utf-8"),
+        ("OrbitControls.js", "text/javascript; charset=utf-8"),
+        ("studio.css", "text/css; charset=utf-8"),
+        ("poses.json", "application/json"),
+    ] {
+        let r = http()
+            .get(addrs.url(&format!("/studio/{file}")))
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{file}");
+        assert_eq!(r.headers()["content-type"], kind, "{file}");
+        assert!(!r.bytes().await.unwrap().is_empty(), "{file}");
+    }
+    let again = http()
+        .get(addrs.url("/"))
+        .header("if-none-match", etag)
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(again.status(), StatusCode::NOT_MODIFIED);
+    let missing = get_json(addrs.url("/studio/nothing.js")).await;
+    assert_eq!(missing["type"], "not_found");
+    let model = http().get(addrs.url("/v1/model")).send().await.unwrap();
+    assert_eq!(model.status(), StatusCode::UNAUTHORIZED);
+    keyed.stop(Duration::from_secs(5)).await.unwrap();
+
+    let off = common::start_server(
+        bundle,
+        ApiConfig {
+            studio: false,
+            ..ApiConfig::default()
+        },
+    )
+    .await;
+    let addrs = Addrs::of(&off);
+    for path in ["/", "/studio/studio.js"] {
+        let r = http().get(addrs.url(path)).send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::NOT_FOUND, "{path}");
+        let body: Value = r.json().await.unwrap();
+        assert_eq!(body["type"], "not_found", "{path}");
+    }
+    assert_eq!(
+        http()
+            .get(addrs.url("/healthz"))
+            .send()
+            .await
+            .unwrap()
+            .status(),
+        StatusCode::OK
+    );
+    off.stop(Duration::from_secs(5)).await.unwrap();
+}
+
+/// `formats: ["bvh", "glb", "glb_bones"]` put the files in the JSON (BVH text, glb as
+/// base64); `?format=` and the Accept header return the file itself, byte for byte the
+/// same; gRPC carries the same bytes. The files' content is checked by the Python end
+/// to end tests (pmg.bvh, Blender, the Khronos validator).
+#[tokio::test(flavor = "multi_thread")]
+async fn files_in_json_as_downloads_and_over_grpc() {
+    use base64::Engine as _;
+    let addrs = server();
+    let mut req = request(24);
+    req["seed"] = json!(3);
+    req["formats"] = json!(["bvh", "glb", "glb_bones"]);
+    let (status, _, body) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    let sample = &body["samples"][0];
+    assert!(sample.get("joints").is_none() && sample.get("rotations").is_none());
+    let bvh = sample["bvh"].as_str().unwrap().to_owned();
+    assert!(
+        bvh.starts_with("HIERARCHY\nROOT Hips\n")
+            && bvh.contains("Frames: 24\nFrame Time: 0.050000\n")
+    );
+    let b64 = base64::engine::general_purpose::STANDARD;
+    let glb = b64.decode(sample["glb"].as_str().unwrap()).unwrap();
+    let bones = b64.decode(sample["glb_bones"].as_str().unwrap()).unwrap();
+    assert_eq!(&glb[..4], b"glTF");
+    assert!(bones.len() < glb.len(), "no mesh, smaller file");
+
+    req["formats"] = json!(null);
+    for (query, accept, media, want) in [
+        ("?format=bvh", None, "application/x-bvh", bvh.as_bytes()),
+        (
+            "",
+            Some("application/x-bvh"),
+            "application/x-bvh",
+            bvh.as_bytes(),
+        ),
+        ("?format=glb", None, "model/gltf-binary", &glb[..]),
+        ("", Some("model/gltf-binary"), "model/gltf-binary", &glb[..]),
+        ("?format=glb_bones", None, "model/gltf-binary", &bones[..]),
+    ] {
+        let mut call = http()
+            .post(addrs.url(&format!("/v1/generate{query}")))
+            .json(&req);
+        if let Some(a) = accept {
+            call = call.header("accept", a);
+        }
+        let r = call.send().await.unwrap();
+        assert_eq!(r.status(), StatusCode::OK, "{query} {accept:?}");
+        assert_eq!(r.headers()["content-type"], media);
+        let disposition = r.headers()["content-disposition"]
+            .to_str()
+            .unwrap()
+            .to_owned();
+        assert!(
+            disposition.starts_with("attachment; filename=\"pmg-3."),
+            "{disposition}"
+        );
+        assert_eq!(&r.bytes().await.unwrap()[..], want, "{query} {accept:?}");
+    }
+
+    for (query, extra, field, rule) in [
+        (
+            "?format=fbx",
+            json!({}),
+            "format",
+            "must be one of \"bvh\", \"glb\", \"glb_bones\"",
+        ),
+        ("?fmt=bvh", json!({}), "fmt", "unknown query parameter"),
+        (
+            "?format=bvh",
+            json!({"samples": 2}),
+            "samples",
+            "samples must be 1",
+        ),
+    ] {
+        let mut body = req.clone();
+        for (k, v) in extra.as_object().unwrap() {
+            body[k] = v.clone();
+        }
+        let r = http()
+            .post(addrs.url(&format!("/v1/generate{query}")))
+            .json(&body)
+            .send()
+            .await
+            .unwrap();
+        assert_eq!(r.status(), StatusCode::BAD_REQUEST, "{query}");
+        let err: Value = r.json().await.unwrap();
+        assert_eq!(err["field"], field, "{err}");
+        assert!(err["error"].as_str().unwrap().contains(rule), "{err}");
+    }
+
+    let mut client = common::grpc_client(addrs.grpc).await;
+    let mut g = common::grpc_request(24);
+    g.seed = Some(3);
+    g.formats = vec!["bvh".into(), "glb".into(), "glb_bones".into()];
+    let reply = client.generate(g).await.unwrap().into_inner();
+    let s = &reply.samples[0];
+    assert!(s.joints.is_empty() && s.rotations.is_empty());
+    assert_eq!(
+        (s.bvh.as_slice(), s.glb.as_slice(), s.glb_bones.as_slice()),
+        (bvh.as_bytes(), &glb[..], &bones[..])
+    );
 }

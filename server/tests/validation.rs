@@ -254,7 +254,7 @@ async fn samples_in_range() {
 #[tokio::test(flavor = "multi_thread")]
 async fn formats_are_known_and_distinct() {
     refused(
-        with(request(40), "formats", json!(["bvh"])),
+        with(request(40), "formats", json!(["fbx"])),
         "formats[0]",
         "must be one of",
     )

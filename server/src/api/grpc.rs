@@ -6,6 +6,7 @@ use super::auth::{self, ApiKey};
 use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
+use super::types::sample_file;
 use super::validate::{GenerateBody, KeyframeBody, JOINTS};
 use super::AppState;
 use crate::request::{GenerateResult, Pose, StageUpdate};
@@ -84,7 +85,7 @@ impl MotionGenerator for GrpcApi {
         let outcome = async {
             let mut job = self.prepare(request, &observer).await?;
             let result = job.finish().await?;
-            Ok::<_, ApiError>(response_proto(result, &job))
+            response_proto(result, &job).map_err(ApiError::internal)
         }
         .instrument(span)
         .await;
@@ -128,9 +129,17 @@ impl MotionGenerator for GrpcApi {
                         });
                     }
                     Ok(Progress::Done(result)) => {
-                        let done = response_proto(result, &job);
-                        observer.succeed();
-                        yield Ok(proto::GenerateStreamResponse { event: Some(Event::Done(done)) });
+                        match response_proto(result, &job) {
+                            Ok(done) => {
+                                observer.succeed();
+                                yield Ok(proto::GenerateStreamResponse { event: Some(Event::Done(done)) });
+                            }
+                            Err(message) => {
+                                let err = ApiError::internal(message);
+                                observer.fail(&err);
+                                yield Err(err.to_status());
+                            }
+                        }
                         break;
                     }
                     Err(err) => {
@@ -268,18 +277,34 @@ fn stage_proto(update: StageUpdate) -> proto::StageUpdate {
     }
 }
 
-pub fn response_proto(result: GenerateResult, job: &Submitted) -> proto::GenerateResponse {
+pub fn response_proto(
+    result: GenerateResult,
+    job: &Submitted,
+) -> Result<proto::GenerateResponse, String> {
+    let f = &job.formats;
     let samples = result
         .samples
         .into_iter()
-        .map(|s| {
+        .map(|s| -> Result<proto::Sample, String> {
+            let file = |on: bool, format: &str| -> Result<Vec<u8>, String> {
+                if on {
+                    sample_file(&s, format, job.fps)
+                } else {
+                    Ok(Vec::new())
+                }
+            };
+            let (bvh, glb, glb_bones) = (
+                file(f.bvh, "bvh")?,
+                file(f.glb, "glb")?,
+                file(f.glb_bones, "glb_bones")?,
+            );
             let feature_dim = s
                 .features
                 .as_ref()
                 .and_then(|f| f.first())
                 .map_or(0, Vec::len);
-            proto::Sample {
-                joints: if job.want_joints {
+            Ok(proto::Sample {
+                joints: if f.joints {
                     flat(&s.joints)
                 } else {
                     Vec::new()
@@ -305,16 +330,20 @@ pub fn response_proto(result: GenerateResult, job: &Submitted) -> proto::Generat
                 feature_dim: feature_dim as u32,
                 rotations: s
                     .rotations
+                    .filter(|_| f.rotations)
                     .into_iter()
                     .flatten()
                     .flatten()
                     .flatten()
                     .collect(),
-            }
+                bvh,
+                glb,
+                glb_bones,
+            })
         })
-        .collect();
+        .collect::<Result<_, _>>()?;
     let t = result.timings;
-    proto::GenerateResponse {
+    Ok(proto::GenerateResponse {
         model_id: result.model_id,
         fps: job.fps,
         frames: job.frames as u32,
@@ -326,7 +355,7 @@ pub fn response_proto(result: GenerateResult, job: &Submitted) -> proto::Generat
             stage_ms: t.stage_ms,
             total_ms: t.total_ms,
         }),
-    }
+    })
 }
 
 #[cfg(test)]

@@ -4,19 +4,20 @@
 //! The generate handler reads the body itself instead of using axum's `Json`
 //! extractor, so that a wrong content type, an oversized or malformed body and
 //! a wrong field type all get the same structured error body as a rule
-//! violation.
+//! violation. A file format asked for by `?format=` or the Accept header
+//! (`application/x-bvh`, `model/gltf-binary`) makes the response that file itself.
 
 use super::auth;
 use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
-use super::types::{GenerateResponse, StageEvent};
+use super::types::{sample_file, GenerateResponse, StageEvent};
 use super::validate;
 use super::AppState;
 use crate::metrics::METRICS;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
-use axum::extract::{DefaultBodyLimit, Request, State};
+use axum::extract::{DefaultBodyLimit, RawQuery, Request, State};
 use axum::http::{header, HeaderMap, HeaderName, HeaderValue, Method, StatusCode};
 use axum::middleware::{self, Next};
 use axum::response::sse::{Event, KeepAlive, Sse};
@@ -33,7 +34,8 @@ use tracing::Instrument;
 pub const REQUEST_ID: &str = "x-request-id";
 
 /// The routes. `/v1/*` sit behind the API key when one is set; health,
-/// readiness, metrics and the OpenAPI document never do. CORS, when origins are
+/// readiness, metrics, the OpenAPI document and the studio (`/`, `/studio/*`)
+/// never do. CORS, when origins are
 /// given, wraps everything (so preflights are answered before the key check).
 pub fn router(state: Arc<AppState>) -> Router {
     let body_limit = state.config.body_limit;
@@ -46,8 +48,15 @@ pub fn router(state: Arc<AppState>) -> Router {
         .route("/v1/generate", post(generate))
         .route("/v1/model", get(model))
         .route_layer(middleware::from_fn_with_state(state.clone(), require_key));
+    // The studio's page and files stay outside the key, like /healthz (api/studio.rs).
+    let studio = if state.config.studio {
+        super::studio::routes()
+    } else {
+        Router::new()
+    };
     let router = Router::new()
         .merge(v1)
+        .merge(studio)
         .route("/healthz", get(healthz))
         .route("/readyz", get(readyz))
         .route("/metrics", get(metrics))
@@ -132,13 +141,21 @@ pub fn cors_layer(origins: &[String]) -> Result<Option<CorsLayer>, String> {
 
 async fn generate(
     State(app): State<Arc<AppState>>,
+    RawQuery(query): RawQuery,
     headers: HeaderMap,
     body: Result<Bytes, BytesRejection>,
 ) -> Response {
     let id = request_id(headers.get(REQUEST_ID).and_then(|v| v.to_str().ok()));
     let mut observer = app.observe("http", &id);
     let span = observer.span().clone();
-    let mut response = match prepare(&app, &headers, body, &observer)
+    let file = match file_format(query.as_deref(), &headers) {
+        Ok(file) => file,
+        Err(err) => {
+            observer.fail(&err);
+            return err.into_response();
+        }
+    };
+    let mut response = match prepare(&app, &headers, body, file, &observer)
         .instrument(span.clone())
         .await
     {
@@ -149,14 +166,22 @@ async fn generate(
         Ok(job) if wants_event_stream(&headers) => event_stream(job, observer).into_response(),
         Ok(mut job) => match job.finish().instrument(span).await {
             Ok(result) => {
-                observer.succeed();
-                Json(GenerateResponse::new(
-                    result,
-                    job.fps,
-                    job.frames,
-                    job.want_joints,
-                ))
-                .into_response()
+                let answer = match file {
+                    Some(format) => file_response(&result, format, job.fps),
+                    None => GenerateResponse::new(result, job.fps, job.frames, &job.formats)
+                        .map(|r| Json(r).into_response())
+                        .map_err(ApiError::internal),
+                };
+                match answer {
+                    Ok(response) => {
+                        observer.succeed();
+                        response
+                    }
+                    Err(err) => {
+                        observer.fail(&err);
+                        err.into_response()
+                    }
+                }
             }
             Err(err) => {
                 observer.fail(&err);
@@ -170,6 +195,92 @@ async fn generate(
     response
 }
 
+/// The media type of each file format.
+fn media_type(format: &str) -> &'static str {
+    if format == "bvh" {
+        "application/x-bvh"
+    } else {
+        "model/gltf-binary"
+    }
+}
+
+/// The file format the response should be, from `?format=` (which wins) or the
+/// Accept header; `None` for the JSON (or event-stream) response.
+fn file_format(query: Option<&str>, headers: &HeaderMap) -> Result<Option<&'static str>, ApiError> {
+    if let Some(pair) = query.unwrap_or("").split('&').find(|p| !p.is_empty()) {
+        let (key, value) = pair.split_once('=').unwrap_or((pair, ""));
+        if key != "format" {
+            return Err(ApiError::invalid(
+                key.to_owned(),
+                format!("unknown query parameter {key:?}: the only one is \"format\""),
+            ));
+        }
+        if query
+            .unwrap_or("")
+            .split('&')
+            .filter(|p| !p.is_empty())
+            .count()
+            > 1
+        {
+            return Err(ApiError::invalid(
+                "format",
+                "give one query parameter, format=NAME",
+            ));
+        }
+        return match validate::FILE_FORMATS.iter().find(|f| **f == value) {
+            Some(f) => Ok(Some(f)),
+            None => Err(ApiError::invalid(
+                "format",
+                format!(
+                    "format must be one of {} (the file the response is), got {value:?}",
+                    validate::quoted_list(&validate::FILE_FORMATS)
+                ),
+            )),
+        };
+    }
+    let accept: Vec<String> = headers
+        .get_all(header::ACCEPT)
+        .iter()
+        .filter_map(|v| v.to_str().ok())
+        .flat_map(|v| v.split(','))
+        .map(|v| {
+            v.split(';')
+                .next()
+                .unwrap_or("")
+                .trim()
+                .to_ascii_lowercase()
+        })
+        .collect();
+    Ok(["bvh", "glb"]
+        .into_iter()
+        .find(|f| accept.iter().any(|a| a == media_type(f))))
+}
+
+/// The file of the only sample, as a download.
+fn file_response(
+    result: &crate::request::GenerateResult,
+    format: &str,
+    fps: f64,
+) -> Result<Response, ApiError> {
+    let sample = result
+        .samples
+        .first()
+        .ok_or_else(|| ApiError::internal("the engine returned no sample"))?;
+    let bytes = sample_file(sample, format, fps).map_err(ApiError::internal)?;
+    let ext = if format == "bvh" { "bvh" } else { "glb" };
+    let name = format!("attachment; filename=\"pmg-{}.{ext}\"", result.seed);
+    let mut response = bytes.into_response();
+    let h = response.headers_mut();
+    h.insert(
+        header::CONTENT_TYPE,
+        HeaderValue::from_static(media_type(format)),
+    );
+    if let Ok(v) = HeaderValue::from_str(&name) {
+        h.insert(header::CONTENT_DISPOSITION, v);
+    }
+    Ok(response)
+}
+
 /// Everything before the engine's first event: content type, body, parse,
 /// readiness, validation and queueing. Errors here are plain HTTP errors
 /// even for event-stream requests, since no stream has started.
@@ -177,6 +288,7 @@ async fn prepare(
     app: &AppState,
     headers: &HeaderMap,
     body: Result<Bytes, BytesRejection>,
+    file: Option<&str>,
     observer: &RequestObserver,
 ) -> Result<Submitted, ApiError> {
     check_content_type(headers)?;
@@ -192,7 +304,10 @@ async fn prepare(
             }
         }
     })?;
-    let body = validate::parse_json(&bytes)?;
+    let mut body = validate::parse_json(&bytes)?;
+    if let Some(format) = file {
+        validate::ask_for_file(&mut body, format)?;
+    }
     observer.describe(&body);
     let engine = app.engine()?;
     let deadline = Deadline::after(app.config.request_timeout);
@@ -235,9 +350,17 @@ fn event_stream(mut job: Submitted, mut observer: RequestObserver) -> Response {
             match job.next().instrument(span.clone()).await {
                 Ok(Progress::Stage(update)) => yield Ok(json_event("stage", &StageEvent::from(update))),
                 Ok(Progress::Done(result)) => {
-                    let response = GenerateResponse::new(result, job.fps, job.frames, job.want_joints);
-                    observer.succeed();
-                    yield Ok(json_event("done", &response));
+                    match GenerateResponse::new(result, job.fps, job.frames, &job.formats) {
+                        Ok(response) => {
+                            observer.succeed();
+                            yield Ok(json_event("done", &response));
+                        }
+                        Err(message) => {
+                            let err = ApiError::internal(message);
+                            observer.fail(&err);
+                            yield Ok(json_event("error", &err.body()));
+                        }
+                    }
                     break;
                 }
                 Err(err) => {

@@ -16,6 +16,7 @@ pub mod http;
 pub mod observe;
 pub mod openapi;
 pub mod pipeline;
+pub mod studio;
 pub mod types;
 pub mod validate;
 
@@ -50,6 +51,8 @@ pub struct ApiConfig {
     pub api_key: Option<ApiKey>,
     /// Origins allowed by CORS (`*`: any); empty: no CORS headers at all.
     pub cors_origins: Vec<String>,
+    /// Serve the web studio at `/` (`--no-studio` turns it off).
+    pub studio: bool,
 }
 
 impl Default for ApiConfig {
@@ -60,6 +63,7 @@ impl Default for ApiConfig {
             queue_capacity: 64,
             api_key: None,
             cors_origins: Vec::new(),
+            studio: true,
         }
     }
 }

@@ -4,8 +4,8 @@
 
 use super::error::ERROR_KINDS;
 use super::validate::{
-    DEFAULT_FOOT_LOCK, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE, MAX_JOINT_SPREAD, SAMPLES,
-    STAGES, STEPS,
+    DEFAULT_FOOT_LOCK, FILE_FORMATS, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE,
+    MAX_JOINT_SPREAD, SAMPLES, STAGES, STEPS,
 };
 use super::ApiConfig;
 use crate::bundle::Bundle;
@@ -50,11 +50,17 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         sample as it finishes, then one `done` event (data: GenerateResponse, the same as the \
                         JSON answer), or an `error` event (data: Error) if generation fails after the stream \
                         started. Errors found before generation starts are plain HTTP errors in both modes. \
+                        With `?format=bvh|glb|glb_bones`, or `Accept: application/x-bvh` or `model/gltf-binary`, \
+                        the answer is that file itself (one sample), as a download. \
                         The `x-request-id` header is echoed (or assigned).",
                     "parameters": [{
                         "name": "x-request-id", "in": "header", "required": false,
                         "description": "Request id for logs (1 to 128 visible ASCII characters); assigned when absent.",
                         "schema": {"type": "string", "maxLength": 128}
+                    }, {
+                        "name": "format", "in": "query", "required": false,
+                        "description": "Answer with this file instead of JSON (adds it to `formats`; `samples` must be 1).",
+                        "schema": {"type": "string", "enum": FILE_FORMATS}
                     }],
                     "requestBody": {
                         "required": true,
@@ -67,6 +73,12 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                                 "application/json": {"schema": {"$ref": "#/components/schemas/GenerateResponse"}},
                                 "text/event-stream": {
                                     "schema": {"type": "string", "description": "SSE: `event: stage` (StageEvent) repeated, then `event: done` (GenerateResponse) or `event: error` (Error)."}
+                                },
+                                "application/x-bvh": {
+                                    "schema": {"type": "string", "description": "The BVH file of the only sample (`format=bvh`)."}
+                                },
+                                "model/gltf-binary": {
+                                    "schema": {"type": "string", "format": "binary", "description": "The binary glTF file of the only sample (`format=glb` or `glb_bones`)."}
                                 }
                             }
                         },
@@ -190,7 +202,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         "type": ["array", "null"], "minItems": 1, "uniqueItems": true,
                         "items": {"type": "string", "enum": FORMATS},
                         "default": ["joints"],
-                        "description": "Outputs per sample: `joints` (world-space positions), `features` (the model's de-normalized per-frame features) and/or `rotations` (per-joint unit quaternions, see Rotations)."
+                        "description": "Outputs per sample: `joints` (world-space positions), `features` (the model's de-normalized per-frame features), `rotations` (per-joint unit quaternions, see Rotations), and files: `bvh` (BVH text), `glb` (binary glTF with a skinned box figure, base64) and `glb_bones` (binary glTF, the joints' node hierarchy only, base64)."
                     },
                     "foot_lock": {
                         "type": ["boolean", "null"], "default": DEFAULT_FOOT_LOCK,
@@ -256,7 +268,10 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     "rotations": {
                         "type": "array", "items": {"$ref": "#/components/schemas/Rotations"},
                         "description": "One Rotations per frame; present when `formats` includes `rotations`."
-                    }
+                    },
+                    "bvh": {"type": "string", "description": "The BVH file (docs/motion.md \"BVH\"); present when `formats` includes `bvh`."},
+                    "glb": {"type": "string", "contentEncoding": "base64", "description": "The binary glTF file, base64; present when `formats` includes `glb`."},
+                    "glb_bones": {"type": "string", "contentEncoding": "base64", "description": "The binary glTF file without skin and mesh, base64; present when `formats` includes `glb_bones`."}
                 }
             }));
     schemas.insert(
@@ -265,10 +280,11 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
             "type": "array", "minItems": JOINTS, "maxItems": JOINTS,
             "items": number_array(4),
             "description": format!(
-                "{JOINTS} unit quaternions (w, x, y, z) rotating column vectors. Joint 0 is the root's global rotation, \
-                 a yaw about +Y taking +Z to the body's forward; joint j >= 1 is the rotation q_j local to its parent's \
-                 bone: G_j = G_parent(j) q_j and p_j = p_parent(j) + G_j (REST_j * length_j), REST_j HumanML3D's unit \
-                 rest direction of the bone (docs/motion.md, \"Rotations\")."
+                "{JOINTS} unit quaternions (w, x, y, z) rotating column vectors, the BVH/glTF layout: joint J's rotation \
+                 moves each of its children c by a fixed offset, p_c = p_J + G_J offset_c, with G_J = G_parent(J) q_J and \
+                 G_0 = q_0 the pelvis's global rotation (a body frame, as is the upper chest's, joint 9); a joint with one \
+                 child turns by the shortest arc from its rest direction, a joint with none has the identity; the rest \
+                 pose is a T-pose facing +Z (docs/motion.md, \"Rotations\")."
             )
         }),
     );

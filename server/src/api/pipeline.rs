@@ -3,7 +3,7 @@
 //! deadline. HTTP, gRPC and the CLI all go through here.
 
 use super::error::ApiError;
-use super::validate::{self, GenerateBody, Limits};
+use super::validate::{self, Formats, GenerateBody, Limits};
 use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
 use crate::request::{GenerateResult, JobEvent, StageUpdate};
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -15,7 +15,7 @@ use tokio::time::Instant;
 /// A queued job and what its response needs besides the engine's result.
 pub struct Submitted {
     pub events: mpsc::Receiver<JobEvent>,
-    pub want_joints: bool,
+    pub formats: Formats,
     pub frames: usize,
     pub fps: f64,
     pub deadline: Deadline,
@@ -86,7 +86,7 @@ pub async fn submit(
     .await
     .map_err(|e| ApiError::internal(format!("validation task failed: {e}")))??;
 
-    let want_joints = validated.want_joints;
+    let formats = validated.formats;
     let frames = validated.request.frames;
     let options = SubmitOptions {
         noise: None,
@@ -106,7 +106,7 @@ pub async fn submit(
         })?;
     Ok(Submitted {
         events,
-        want_joints,
+        formats,
         frames,
         fps: engine.bundle().manifest.motion.fps,
         deadline,

@@ -1,7 +1,10 @@
 //! The JSON response shapes of `POST /v1/generate` (and of `pmg generate
 //! --out FILE.json`), built from the engine's `GenerateResult`.
 
-use crate::request::{GenerateResult, Pose, Rotations, StageUpdate};
+use super::validate::Formats;
+use crate::export::{bvh, glb};
+use crate::request::{GenerateResult, Pose, Rotations, SampleResult, StageUpdate};
+use base64::Engine as _;
 use serde::Serialize;
 
 #[derive(Debug, Clone, Serialize)]
@@ -29,6 +32,15 @@ pub struct SampleResponse {
     /// present when "rotations" was asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub rotations: Option<Vec<Rotations>>,
+    /// The BVH file's text (docs/motion.md "BVH"), when "bvh" was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub bvh: Option<String>,
+    /// The binary glTF file, base64 (standard alphabet, padded), when "glb" was asked for.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub glb: Option<String>,
+    /// The same without skin and mesh (the joints' node hierarchy), for "glb_bones".
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub glb_bones: Option<String>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -73,42 +85,70 @@ impl From<StageUpdate> for StageEvent {
     }
 }
 
+/// One file of a sample: the bytes of `format` (one of `validate::FILE_FORMATS`).
+/// Fails only when the sample lacks rotations (the request did not ask the engine
+/// for them: a bug, reported as an internal error).
+pub fn sample_file(s: &SampleResult, format: &str, fps: f64) -> Result<Vec<u8>, String> {
+    let (Some(rotations), Some(offsets)) = (&s.rotations, &s.offsets) else {
+        return Err(format!("{format}: the engine returned no rotations"));
+    };
+    match format {
+        "bvh" => bvh::write_bvh(&s.joints, rotations, offsets, fps).map(String::into_bytes),
+        "glb" => glb::write_glb(&s.joints, rotations, offsets, true, fps),
+        "glb_bones" => glb::write_glb(&s.joints, rotations, offsets, false, fps),
+        other => Err(format!("{other:?} is not a file format")),
+    }
+}
+
 impl GenerateResponse {
-    /// `want_joints`: whether the client asked for the joints format.
+    /// The response to a request that asked for `formats`.
     pub fn new(
         result: GenerateResult,
         fps: f64,
         frames: usize,
-        want_joints: bool,
-    ) -> GenerateResponse {
+        formats: &Formats,
+    ) -> Result<GenerateResponse, String> {
+        let b64 = |bytes: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(bytes);
         let samples = result
             .samples
             .into_iter()
-            .map(|s| SampleResponse {
-                joints: want_joints.then_some(s.joints),
-                stages: s
-                    .stage_frames
-                    .into_iter()
-                    .enumerate()
-                    .map(|(k, frames)| StageFrames {
-                        stage: k + 1,
-                        frames,
-                    })
-                    .collect(),
-                keyframes: s
-                    .keyframes
-                    .into_iter()
-                    .map(|k| KeyframeReport {
-                        frame: k.frame,
-                        max_joint_error: k.max_joint_error,
-                    })
-                    .collect(),
-                features: s.features,
-                rotations: s.rotations,
+            .map(|s| -> Result<SampleResponse, String> {
+                let file =
+                    |on: bool, format: &str| on.then(|| sample_file(&s, format, fps)).transpose();
+                let bvh = file(formats.bvh, "bvh")?
+                    .map(|b| String::from_utf8(b).map_err(|e| format!("bvh: {e}")))
+                    .transpose()?;
+                let glb = file(formats.glb, "glb")?.map(b64);
+                let glb_bones = file(formats.glb_bones, "glb_bones")?.map(b64);
+                Ok(SampleResponse {
+                    joints: formats.joints.then_some(s.joints),
+                    stages: s
+                        .stage_frames
+                        .into_iter()
+                        .enumerate()
+                        .map(|(k, frames)| StageFrames {
+                            stage: k + 1,
+                            frames,
+                        })
+                        .collect(),
+                    keyframes: s
+                        .keyframes
+                        .into_iter()
+                        .map(|k| KeyframeReport {
+                            frame: k.frame,
+                            max_joint_error: k.max_joint_error,
+                        })
+                        .collect(),
+                    features: s.features,
+                    rotations: if formats.rotations { s.rotations } else { None },
+                    bvh,
+                    glb,
+                    glb_bones,
+                })
             })
-            .collect();
+            .collect::<Result<_, _>>()?;
         let t = result.timings;
-        GenerateResponse {
+        Ok(GenerateResponse {
             model_id: result.model_id,
             fps,
             frames,
@@ -120,6 +160,6 @@ impl GenerateResponse {
                 stage_ms: t.stage_ms,
                 total_ms: t.total_ms,
             },
-        }
+        })
     }
 }

@@ -25,8 +25,11 @@ pub const MAX_ABS_COORDINATE: f64 = 1000.0;
 /// metres. A human body spans about 2 m; 5 m leaves room for odd rigs but
 /// rejects poses that are not a body.
 pub const MAX_JOINT_SPREAD: f64 = 5.0;
-/// The output formats a request may ask for.
-pub const FORMATS: [&str; 3] = ["joints", "features", "rotations"];
+/// The output formats a request may ask for (`bvh`, `glb` and `glb_bones` are files:
+/// `crate::export`).
+pub const FORMATS: [&str; 6] = ["joints", "features", "rotations", "bvh", "glb", "glb_bones"];
+/// The formats that are files, which `?format=` or the Accept header may ask for alone.
+pub const FILE_FORMATS: [&str; 3] = ["bvh", "glb", "glb_bones"];
 /// Whether the feet are locked when a request does not say (`foot_lock`).
 pub const DEFAULT_FOOT_LOCK: bool = true;
 
@@ -117,8 +120,8 @@ pub fn bundle_tokenizer(bundle: &Bundle) -> impl FnOnce(&str) -> Result<Vec<i64>
 #[derive(Debug, Clone)]
 pub struct Validated {
     pub request: GenerateRequest,
-    /// Whether the client asked for joints (the engine always computes them).
-    pub want_joints: bool,
+    /// What the client asked for (the engine always computes joints).
+    pub formats: Formats,
 }
 
 /// Parses a JSON body. Syntax errors are `MalformedJson` (400); wrong types,
@@ -281,10 +284,11 @@ where
             seed: body.seed.unwrap_or_else(random_seed),
             samples,
             want_features: formats.features,
-            want_rotations: formats.rotations,
+            // the files are written from the rotations
+            want_rotations: formats.rotations || formats.bvh || formats.glb || formats.glb_bones,
             foot_lock: body.foot_lock.unwrap_or(DEFAULT_FOOT_LOCK),
         },
-        want_joints: formats.joints,
+        formats,
     })
 }
 
@@ -403,28 +407,46 @@ fn pose(rows: &[Vec<f64>], field: &str) -> Result<Pose, ApiError> {
 }
 
 /// Which outputs a request asked for.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-struct Formats {
-    joints: bool,
-    features: bool,
-    rotations: bool,
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq)]
+pub struct Formats {
+    pub joints: bool,
+    pub features: bool,
+    pub rotations: bool,
+    pub bvh: bool,
+    pub glb: bool,
+    pub glb_bones: bool,
 }
 
-/// `FORMATS` as the messages list them: `"joints", "features", "rotations"`.
-fn format_list() -> String {
-    FORMATS
+impl Formats {
+    /// The flag of format `name` (one of `FORMATS`).
+    fn flag(&mut self, name: &str) -> Option<&mut bool> {
+        Some(match name {
+            "joints" => &mut self.joints,
+            "features" => &mut self.features,
+            "rotations" => &mut self.rotations,
+            "bvh" => &mut self.bvh,
+            "glb" => &mut self.glb,
+            "glb_bones" => &mut self.glb_bones,
+            _ => return None,
+        })
+    }
+}
+
+/// `names` as the messages list them: `"joints", "features", ...`.
+pub fn quoted_list(names: &[&str]) -> String {
+    names
         .iter()
         .map(|f| format!("{f:?}"))
         .collect::<Vec<_>>()
         .join(", ")
 }
 
+fn format_list() -> String {
+    quoted_list(&FORMATS)
+}
+
 fn formats(formats: Option<Vec<String>>) -> Result<Formats, ApiError> {
-    let mut out = Formats {
-        joints: false,
-        features: false,
-        rotations: false,
-    };
+    let mut out = Formats::default();
     let Some(formats) = formats else {
         out.joints = true;
         return Ok(out);
@@ -439,20 +461,13 @@ fn formats(formats: Option<Vec<String>>) -> Result<Formats, ApiError> {
         ));
     }
     for (i, f) in formats.iter().enumerate() {
-        let seen = match f.as_str() {
-            "joints" => std::mem::replace(&mut out.joints, true),
-            "features" => std::mem::replace(&mut out.features, true),
-            "rotations" => std::mem::replace(&mut out.rotations, true),
-            other => {
-                return Err(ApiError::invalid(
-                    format!("formats[{i}]"),
-                    format!(
-                        "formats[{i}] must be one of {}, got {other:?}",
-                        format_list()
-                    ),
-                ))
-            }
+        let Some(flag) = out.flag(f) else {
+            return Err(ApiError::invalid(
+                format!("formats[{i}]"),
+                format!("formats[{i}] must be one of {}, got {f:?}", format_list()),
+            ));
         };
+        let seen = std::mem::replace(flag, true);
         if seen {
             return Err(ApiError::invalid(
                 format!("formats[{i}]"),
@@ -461,6 +476,26 @@ fn formats(formats: Option<Vec<String>>) -> Result<Formats, ApiError> {
         }
     }
     Ok(out)
+}
+
+/// Adds file format `format` to `body.formats` for a response that is that file
+/// (`?format=` or the Accept header): the file holds one motion, so `samples` must be 1.
+pub fn ask_for_file(body: &mut GenerateBody, format: &str) -> Result<(), ApiError> {
+    if body.samples.is_some_and(|n| n != 1) {
+        return Err(ApiError::invalid(
+            "samples",
+            format!(
+                "a {format} file holds one motion: samples must be 1, got {} \
+                 (ask for formats: [{format:?}] in JSON for several)",
+                body.samples.unwrap_or(1)
+            ),
+        ));
+    }
+    let formats = body.formats.get_or_insert_with(Vec::new);
+    if !formats.iter().any(|f| f == format) {
+        formats.push(format.to_owned());
+    }
+    Ok(())
 }
 
 /// A seed for requests that did not give one. Not cryptographic; it only
@@ -538,7 +573,7 @@ mod tests {
         let r = v.request;
         assert_eq!((r.frames, r.stages, r.steps, r.samples), (60, 3, 10, 1));
         assert_eq!(r.guidance, 3.0);
-        assert!(v.want_joints && !r.want_features && !r.want_rotations);
+        assert!(v.formats.joints && !r.want_features && !r.want_rotations);
         assert!(r.foot_lock, "feet are locked by default");
         assert_eq!(r.token_ids.len(), 5);
         assert_eq!(r.text, "a person walks");
@@ -782,12 +817,19 @@ mod tests {
             ..body()
         };
         rejects(f(&[]), "formats", "at least one");
-        rejects(f(&["joints", "bvh"]), "formats[1]", "must be one of");
+        rejects(f(&["joints", "fbx"]), "formats[1]", "must be one of");
         rejects(f(&["joints", "joints"]), "formats[1]", "listed twice");
+        let err = check(f(&["BVH"])).unwrap_err().to_string();
+        for name in FORMATS {
+            assert!(err.contains(&format!("{name:?}")), "{err}");
+        }
         let v = check(f(&["features"])).unwrap();
-        assert!(!v.want_joints && v.request.want_features);
+        assert!(!v.formats.joints && v.request.want_features);
         let v = check(f(&["rotations", "joints"])).unwrap();
-        assert!(v.want_joints && v.request.want_rotations && !v.request.want_features);
+        assert!(v.formats.joints && v.request.want_rotations && !v.request.want_features);
+        // a file is written from the rotations, which the response then leaves out
+        let v = check(f(&["glb_bones"])).unwrap();
+        assert!(v.formats.glb_bones && !v.formats.rotations && v.request.want_rotations);
     }
 
     #[test]

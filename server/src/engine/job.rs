@@ -661,6 +661,7 @@ impl Job {
             results.push(SampleResult {
                 joints,
                 rotations: self.req.want_rotations.then_some(out.rotations),
+                offsets: self.req.want_rotations.then_some(out.offsets),
                 stage_frames: self.part.stages.clone(),
                 keyframes,
                 features,
