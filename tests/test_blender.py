@@ -23,8 +23,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))  # blender_check, next 
 
 from blender_check import blender_evaluate_many, have_blender, to_pmg_order  # noqa: E402
 from pmg import bvh_writer, gltf_writer, skeleton  # noqa: E402
-from pmg.data import synth_clip  # noqa: E402
-from pmg.motion import PARENTS, rot_y  # noqa: E402
+from pmg.data import synth_clip, turning  # noqa: E402
+from pmg.motion import PARENTS  # noqa: E402
 
 TOLERANCE_M = 1e-3
 
@@ -34,18 +34,6 @@ def _walk(n: int = 60, seed: int = 3) -> np.ndarray:
     return joints.astype(np.float64)
 
 
-def _turning(p: np.ndarray, degrees: float) -> np.ndarray:
-    """``p`` turned about its first root position by a yaw growing linearly to ``degrees``."""
-    yaw = np.radians(np.linspace(0.0, degrees, len(p)))
-    c = p[0, 0] * [1, 0, 1]
-    return np.einsum("nij,nkj->nki", rot_y(yaw), p - c) + c
-
-
-def _on_one_skeleton(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(joints, rotations, offsets) of ``p`` rebuilt on frame 0's skeleton, as the service returns."""
-    off = np.broadcast_to(skeleton.skeleton_offsets(p[0]), p.shape)
-    q = skeleton.inverse_kinematics(p)
-    return skeleton.forward_kinematics(q, p[:, 0], off), q, off
 
 
 def _growing() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -59,10 +47,10 @@ def _growing() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _motions() -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
     p = _walk()
     return {
-        "walk": _on_one_skeleton(p),
-        "turn_180": _on_one_skeleton(_turning(p, 180.0)),
-        "backwards": _on_one_skeleton(_turning(p[::-1], 0.0)),  # facing +Z, going -Z
-        "backwards_turning": _on_one_skeleton(_turning(p[::-1], -200.0)),
+        "walk": skeleton.rebuild_on_first_frame(p),
+        "turn_180": skeleton.rebuild_on_first_frame(turning(p, 180.0)),
+        "backwards": skeleton.rebuild_on_first_frame(turning(p[::-1], 0.0)),  # facing +Z, going -Z
+        "backwards_turning": skeleton.rebuild_on_first_frame(turning(p[::-1], -200.0)),
         "growing_skeleton": _growing(),
     }
 

@@ -8,10 +8,8 @@ from __future__ import annotations
 
 import json
 import os
-import socket
 import subprocess
 import sys
-import time
 import urllib.error
 import urllib.request
 from pathlib import Path
@@ -27,27 +25,10 @@ from pmg.export import export_bundle
 from pmg.output import output
 from pmg.train import train
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # serving, next to this file
+from serving import serve  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
-
-
-def _binary() -> Path:
-    b = Path(os.environ.get("PMG_BIN", ROOT / "target" / "debug" / "pmg"))
-    if not b.exists():
-        pytest.fail(f"service binary {b} not found: build it with `cargo build -p pmg-server` or set PMG_BIN")
-    return b
-
-
-def _ort() -> str:
-    p = os.environ.get("ORT_DYLIB_PATH")
-    if not p or not Path(p).exists():
-        pytest.fail("ORT_DYLIB_PATH must name libonnxruntime.so (scripts/test.sh sets it)")
-    return p
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _call(url: str, body: dict | None = None) -> tuple[int, dict]:
@@ -76,33 +57,8 @@ def exported(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="module")
 def server(exported):
-    http, grpc = _free_port(), _free_port()
-    proc = subprocess.Popen(
-        [str(_binary()), "serve", "--bundle", str(exported), "--port", str(http), "--grpc-port", str(grpc),
-         "--host", "127.0.0.1", "--ort-dylib", _ort()],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-    )
-    base = f"http://127.0.0.1:{http}"
-    deadline = time.time() + 60
-    while True:
-        if proc.poll() is not None:
-            pytest.fail(f"pmg serve exited with {proc.returncode}:\n{proc.stdout.read()}")
-        try:
-            with urllib.request.urlopen(base + "/readyz", timeout=2) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        if time.time() > deadline:
-            proc.kill()
-            pytest.fail("pmg serve did not become ready in 60 s")
-        time.sleep(0.2)
-    yield base
-    proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    with serve(exported, ready_s=60) as base:
+        yield base
 
 
 def _world_pose(kind: str, seed: int) -> np.ndarray:
@@ -283,7 +239,6 @@ def test_the_turn_and_the_walk_backwards_do_turn_and_go_backwards(file_responses
 
 
 def test_blender_imports_the_files_with_the_same_joints(file_responses):
-    sys.path.insert(0, str(ROOT / "tests"))
     from blender_check import blender_evaluate_many, have_blender, to_pmg_order
 
     if not have_blender():

@@ -23,8 +23,7 @@ import json
 import os
 import re
 import shutil
-import socket
-import subprocess
+import sys
 import tempfile
 import time
 import urllib.error
@@ -36,32 +35,15 @@ import pytest
 
 from pmg.motion import PARENTS
 
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # serving, next to this file
+from serving import serve  # noqa: E402
+
 ROOT = Path(__file__).resolve().parents[1]
 BUNDLE = Path(os.environ.get("PMG_STUDIO_BUNDLE", ROOT / "models" / "bundles" / "tiny"))
 SCREENSHOT = Path(os.environ.get("PMG_STUDIO_SCREENSHOT", ROOT / "target" / "studio.png"))
 KEY = "studio-test-key-1"
 FRAMES = 60
 STAGES = 3
-
-
-def _binary() -> Path:
-    b = Path(os.environ.get("PMG_BIN", ROOT / "target" / "debug" / "pmg"))
-    if not b.exists():
-        pytest.fail(f"service binary {b} not found: build it with `cargo build -p pmg-server` or set PMG_BIN")
-    return b
-
-
-def _ort() -> str:
-    p = os.environ.get("ORT_DYLIB_PATH")
-    if not p or not Path(p).exists():
-        pytest.fail("ORT_DYLIB_PATH must name libonnxruntime.so (scripts/test.sh sets it)")
-    return p
-
-
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _browser_paths() -> tuple[str, str]:
@@ -95,34 +77,8 @@ def _get(url: str, key: str | None = None) -> tuple[int, dict[str, str], bytes]:
 def server():
     if not (BUNDLE / "manifest.json").is_file():
         pytest.fail(f"no bundle at {BUNDLE}")
-    http, grpc = _free_port(), _free_port()
-    proc = subprocess.Popen(
-        [str(_binary()), "serve", "--bundle", str(BUNDLE), "--port", str(http), "--grpc-port", str(grpc),
-         "--host", "127.0.0.1", "--ort-dylib", _ort()],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
-        env={**os.environ, "PMG_API_KEY": KEY},
-    )
-    base = f"http://127.0.0.1:{http}"
-    deadline = time.time() + 120
-    while True:
-        if proc.poll() is not None:
-            pytest.fail(f"pmg serve exited with {proc.returncode}:\n{proc.stdout.read()}")
-        try:
-            with urllib.request.urlopen(base + "/readyz", timeout=2) as r:
-                if r.status == 200:
-                    break
-        except OSError:
-            pass
-        if time.time() > deadline:
-            proc.kill()
-            pytest.fail("pmg serve did not become ready in 120 s")
-        time.sleep(0.2)
-    yield base
-    proc.terminate()
-    try:
-        proc.wait(timeout=20)
-    except subprocess.TimeoutExpired:
-        proc.kill()
+    with serve(BUNDLE, env={"PMG_API_KEY": KEY}) as base:
+        yield base
 
 
 @pytest.fixture(scope="module")

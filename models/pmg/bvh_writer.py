@@ -97,6 +97,15 @@ def continuous_euler(angles: np.ndarray) -> np.ndarray:
     return out
 
 
+def check_motion(writer: str, joints: np.ndarray, rotations: np.ndarray, offsets: np.ndarray) -> bool:
+    """Whether the skeleton changes over the motion (then every joint's offset is
+    animated too); ValueError naming ``writer`` for arrays of the wrong shapes."""
+    n = len(joints)
+    if n == 0 or rotations.shape != (n, NUM_JOINTS, 4) or offsets.shape != (n, NUM_JOINTS, 3):
+        raise ValueError(f"{writer}: joints {joints.shape}, rotations {rotations.shape}, offsets {offsets.shape}")
+    return bool(np.abs(np.asarray(offsets, np.float64) - offsets[:1]).max() > SKELETON_TOLERANCE)
+
+
 def _fmt(v: float) -> str:
     s = f"{v:.6f}"
     return "0.000000" if s == "-0.000000" else s
@@ -106,13 +115,9 @@ def write_bvh(joints: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, fp
     """The BVH text of one motion: world ``joints`` [N, 22, 3] (only the root is read),
     local ``rotations`` [N, 22, 4] and ``offsets`` [N, 22, 3] in ``pmg.skeleton``'s layout
     (``pmg.output.Output``'s fields)."""
-    joints = np.asarray(joints, np.float64)
-    rotations = np.asarray(rotations, np.float64)
-    offsets = np.asarray(offsets, np.float64)
+    joints, rotations, offsets = (np.asarray(x, np.float64) for x in (joints, rotations, offsets))
+    moving = check_motion("write_bvh", joints, rotations, offsets)
     n = len(joints)
-    if n == 0 or rotations.shape != (n, NUM_JOINTS, 4) or offsets.shape != (n, NUM_JOINTS, 3):
-        raise ValueError(f"write_bvh: joints {joints.shape}, rotations {rotations.shape}, offsets {offsets.shape}")
-    moving = bool(np.abs(offsets - offsets[:1]).max() > SKELETON_TOLERANCE)
     euler = np.degrees(np.stack([continuous_euler(matrix_to_euler(quat_to_matrix(rotations[:, j]), ROTATION_ORDERS[j]))
                                  for j in range(NUM_JOINTS)], axis=1))  # [N, 22, 3]
     children = {j: [c for c in BVH_ORDER if PARENTS[c] == j] for j in range(NUM_JOINTS)}

@@ -676,6 +676,16 @@ def synth_clip(kind: str, n_frames: int, rng: np.random.Generator) -> tuple[np.n
     return (joints + shift).astype(np.float32), caps
 
 
+def turning(joints: np.ndarray, degrees: float) -> np.ndarray:
+    """World joints [N, 22, 3] turned about their first root position (vertical axis) by
+    a yaw growing linearly from 0 to ``degrees`` over the frames: a turn, or with a
+    reversed walk a turn while walking backwards (test motions for the file exporters)."""
+    p = np.asarray(joints, np.float64)
+    yaw = np.radians(np.linspace(0.0, degrees, len(p)))
+    c = p[0, 0] * [1, 0, 1]
+    return np.einsum("nij,nkj->nki", M.rot_y(yaw), p - c) + c
+
+
 def write_synthetic_dataset(
     root: str | Path,
     n_clips: int = 40,

@@ -23,7 +23,7 @@ import struct
 
 import numpy as np
 
-from .bvh_writer import BVH_NAMES, SKELETON_TOLERANCE
+from .bvh_writer import BVH_NAMES, check_motion
 from .motion import FPS, NUM_JOINTS, PARENTS
 from .skeleton import REST_DIRECTIONS
 
@@ -116,13 +116,9 @@ def write_glb(joints: np.ndarray, rotations: np.ndarray, offsets: np.ndarray, *,
     """The ``.glb`` bytes of one motion: world ``joints`` [N, 22, 3] (only the root is
     read), local ``rotations`` [N, 22, 4] (w, x, y, z) and ``offsets`` [N, 22, 3] in
     ``pmg.skeleton``'s layout (``pmg.output.Output``'s fields)."""
-    joints = np.asarray(joints, np.float32)
-    rotations = np.asarray(rotations, np.float32)
-    offsets = np.asarray(offsets, np.float32)
+    joints, rotations, offsets = (np.asarray(x, np.float32) for x in (joints, rotations, offsets))
+    moving = check_motion("write_glb", joints, rotations, offsets)
     n = len(joints)
-    if n == 0 or rotations.shape != (n, NUM_JOINTS, 4) or offsets.shape != (n, NUM_JOINTS, 3):
-        raise ValueError(f"write_glb: joints {joints.shape}, rotations {rotations.shape}, offsets {offsets.shape}")
-    moving = bool(np.abs(offsets.astype(np.float64) - offsets[:1]).max() > SKELETON_TOLERANCE)
     buf = _Buffer()
     nodes = []
     for j in range(NUM_JOINTS):

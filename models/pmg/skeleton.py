@@ -256,3 +256,13 @@ def rebuild(joints: np.ndarray, offsets: np.ndarray) -> tuple[np.ndarray, np.nda
     the skeleton of ``offsets`` [N, 22, 3], from the same root."""
     q = inverse_kinematics(joints)
     return forward_kinematics(q, np.asarray(joints, np.float64)[:, 0], offsets), q
+
+
+def rebuild_on_first_frame(joints: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(positions, local rotations, offsets [N, 22, 3]) of ``joints`` [N, 22, 3] rebuilt on
+    frame 0's skeleton: one rigid character, as the service returns without keyframes of
+    differing sizes."""
+    p = np.asarray(joints, np.float64)
+    off = np.broadcast_to(skeleton_offsets(p[0]), p.shape)
+    pos, q = rebuild(p, off)
+    return pos, q, off

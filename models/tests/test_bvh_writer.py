@@ -9,8 +9,7 @@ import numpy as np
 import pytest
 
 from pmg import bvh, bvh_writer, skeleton
-from pmg.data import synth_clip
-from pmg.motion import rot_y
+from pmg.data import synth_clip, turning
 
 
 def _walk(n: int = 60, seed: int = 3) -> np.ndarray:
@@ -18,18 +17,6 @@ def _walk(n: int = 60, seed: int = 3) -> np.ndarray:
     return joints.astype(np.float64)
 
 
-def _turning(p: np.ndarray, degrees: float) -> np.ndarray:
-    """``p`` turned about its first root position by a yaw growing linearly to ``degrees``."""
-    yaw = np.radians(np.linspace(0.0, degrees, len(p)))
-    c = p[0, 0] * [1, 0, 1]
-    return np.einsum("nij,nkj->nki", rot_y(yaw), p - c) + c
-
-
-def _on_one_skeleton(p: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(joints, rotations, offsets) of ``p`` rebuilt on frame 0's skeleton, as the service returns."""
-    off = np.broadcast_to(skeleton.skeleton_offsets(p[0]), p.shape)
-    q = skeleton.inverse_kinematics(p)
-    return skeleton.forward_kinematics(q, p[:, 0], off), q, off
 
 
 @pytest.mark.parametrize("motion", ["walk", "turn_180", "spin_400", "backwards", "backwards_turning"])
@@ -37,12 +24,12 @@ def test_round_trip_gives_back_the_joints(motion):
     p = _walk()
     p = {
         "walk": p,
-        "turn_180": _turning(p, 180.0),
-        "spin_400": _turning(p, 400.0),
-        "backwards": _turning(p[::-1], 0.0),  # the walk played backwards: facing +Z, going -Z
-        "backwards_turning": _turning(p[::-1], -200.0),
+        "turn_180": turning(p, 180.0),
+        "spin_400": turning(p, 400.0),
+        "backwards": turning(p[::-1], 0.0),  # the walk played backwards: facing +Z, going -Z
+        "backwards_turning": turning(p[::-1], -200.0),
     }[motion]
-    joints, q, off = _on_one_skeleton(p)
+    joints, q, off = skeleton.rebuild_on_first_frame(p)
     text = bvh_writer.write_bvh(joints, q, off)
     np.testing.assert_allclose(bvh_writer.bvh_joints(text), joints, atol=1e-5)
     b = bvh.parse_bvh(text)
@@ -52,7 +39,7 @@ def test_round_trip_gives_back_the_joints(motion):
 
 
 def test_angles_are_continuous_through_a_full_turn():
-    joints, q, off = _on_one_skeleton(_turning(_walk(), 400.0))
+    joints, q, off = skeleton.rebuild_on_first_frame(turning(_walk(), 400.0))
     b = bvh.parse_bvh(bvh_writer.write_bvh(joints, q, off))
     yaw = b.channel("Hips", "Yrotation")
     assert yaw.max() - yaw.min() > 360.0  # not wrapped back into (-180, 180]
@@ -97,8 +84,8 @@ def test_glb_round_trip_gives_back_the_joints(motion, mesh):
     from pmg import gltf_writer
 
     p = _walk()
-    p = _turning(p, 180.0) if motion == "turn_180" else p[::-1]
-    joints, q, off = _on_one_skeleton(p)
+    p = turning(p, 180.0) if motion == "turn_180" else p[::-1]
+    joints, q, off = skeleton.rebuild_on_first_frame(p)
     data = gltf_writer.write_glb(joints, q, off, mesh=mesh)
     np.testing.assert_allclose(gltf_writer.glb_joints(data), joints, atol=1e-5)
     gltf, binary = gltf_writer.read_glb(data)

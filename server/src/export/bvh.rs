@@ -52,9 +52,6 @@ pub const ROTATION_ORDERS: [&str; 22] = [
     "ZXY", "ZXY", "ZYX", "ZXY", "ZXY", "ZXY", "ZXY", "ZXY", "ZXY",
 ];
 
-/// Offsets that change by less than this (m) over the motion count as one skeleton.
-pub const SKELETON_TOLERANCE: f64 = 1e-6;
-
 type Mat = [[f64; 3]; 3];
 
 /// The rotation matrix of a unit quaternion (w, x, y, z).
@@ -147,19 +144,8 @@ pub fn write_bvh(
     offsets: &[Offsets],
     fps: f64,
 ) -> Result<String, String> {
+    let moving = super::check_motion("write_bvh", joints, rotations, offsets)?;
     let n = joints.len();
-    if n == 0 || rotations.len() != n || offsets.len() != n {
-        return Err(format!(
-            "write_bvh: {n} frames of joints, {} of rotations, {} of offsets",
-            rotations.len(),
-            offsets.len()
-        ));
-    }
-    let moving = offsets.iter().any(|o| {
-        o.iter().zip(offsets[0].iter()).any(|(a, b)| {
-            (0..3).any(|c| (f64::from(a[c]) - f64::from(b[c])).abs() > SKELETON_TOLERANCE)
-        })
-    });
     // Euler angles in degrees, [frame][joint], continuous along the frames.
     let mut euler = vec![[[0.0f64; 3]; 22]; n];
     for j in 0..22 {

@@ -8,7 +8,7 @@
 //! joint's translation when the skeleton changes over the motion). `glb` adds a skin and a
 //! box per bone bound to the joint that moves it, so that any viewer shows a figure.
 
-use super::bvh::{BVH_NAMES, SKELETON_TOLERANCE};
+use super::bvh::BVH_NAMES;
 use crate::request::{Offsets, Pose, Rotations};
 use crate::skeleton::{PARENTS, REST_DIRECTIONS};
 use serde_json::{json, Value};
@@ -179,19 +179,8 @@ pub fn write_glb(
     mesh: bool,
     fps: f64,
 ) -> Result<Vec<u8>, String> {
+    let moving = super::check_motion("write_glb", joints, rotations, offsets)?;
     let n = joints.len();
-    if n == 0 || rotations.len() != n || offsets.len() != n {
-        return Err(format!(
-            "write_glb: {n} frames of joints, {} of rotations, {} of offsets",
-            rotations.len(),
-            offsets.len()
-        ));
-    }
-    let moving = offsets.iter().any(|o| {
-        o.iter().zip(offsets[0].iter()).any(|(a, b)| {
-            (0..3).any(|c| (f64::from(a[c]) - f64::from(b[c])).abs() > SKELETON_TOLERANCE)
-        })
-    });
     let mut buf = Buffer::default();
     let mut nodes: Vec<Value> = (0..22)
         .map(|j| {
