@@ -12,21 +12,28 @@ What one run measures (docs/performance.md explains the method):
    after the warm-up time and once every client has had one answer; completions inside the
    window count. Per point: requests/s, frames/s, latency p50/p95/p99 (client side), mean
    batch size and the ONNX Runtime busy fraction (from /metrics, diffed across the window).
-2. Single request: the service (fresh start, one client, requests one after another)
+2. Engine workers: the old default (`--workers 1 --threads 1`, one engine thread) against
+   the new one (no flags: one worker per core available, one intra-op thread each), at the
+   same concurrencies, on a text-only request of 120 frames (--workers-frames), as load
+   points like those of 1. Per point also the throughput over C = 1's of the same setting.
+3. Single request: the service (fresh start, one client, requests one after another)
    against pmg.sampler.generate_bundle (ONNX Runtime + diffusers UniPC) on the same bundle,
    text, frames, keyframes, stages, steps, guidance and ORT intra-op thread count.
-3. ORT share: for the service, (text encoder + FSD + denoiser call histograms) / request
+4. ORT share: for the service, (text encoder + FSD + denoiser call histograms) / request
    duration histogram, with (text + stage times of the responses) / the same as an upper
    bound; for Python, the time inside InferenceSession.run over the generate_bundle call.
 
-Everything is repeated --rounds times (3), interleaved: at each concurrency the on and off
-points run back to back, in alternating order, and the single-request rounds alternate
-service and Python. Every figure is also given as a ratio against a baseline of the same
-run, paired within a round: batching on over off at each concurrency, Python over Rust.
+Everything is repeated --rounds times (3), interleaved: at each concurrency the two points
+compared (batching on and off; the new and the old default) run back to back, in
+alternating order, and the single-request rounds alternate service and Python. Every figure
+is also given as a ratio against a baseline of the same run, paired within a round: batching
+on over off and new default over old at each concurrency, Python over Rust.
 
-    bench/run.sh                                  # tiny bundle, ~5 min on 2 cores
-    bench/run.sh --bundle models/bundles/default  # the real model, ~5 min
-    bench/run.sh --smoke --out /tmp/bench         # CI: ~20 s, fails on any non-200
+    bench/run.sh                                  # tiny bundle, ~9 min on 2 cores
+    bench/run.sh --bundle models/bundles/default  # the real model, ~10 min
+    bench/run.sh --bundle models/bundles/default --skip-batching --skip-python --skip-int8
+                                                  # the engine-workers comparison alone, ~5 min
+    bench/run.sh --smoke --out /tmp/bench         # CI: ~30 s, fails on any non-200
 """
 
 from __future__ import annotations
@@ -163,14 +170,19 @@ def parse_metrics(text: str) -> dict[str, float]:
 class Server:
     """One `pmg serve` on free local ports; stopped with SIGTERM (then SIGKILL)."""
 
-    def __init__(self, bin_path: str, bundle: str, ort: str, threads: int, max_batch: int | None,
-                 queue_capacity: int | None, log_path: Path, drain: int = 5, int8: bool = False):
+    def __init__(self, bin_path: str, bundle: str, ort: str, threads: int | None, max_batch: int | None,
+                 queue_capacity: int | None, log_path: Path, drain: int = 5, int8: bool = False,
+                 workers: int | None = None):
+        """`None` for threads, max_batch, queue_capacity or workers: the server's default."""
         self.http_port, self.grpc_port = free_port(), free_port()
         while self.grpc_port == self.http_port:
             self.grpc_port = free_port()
         cmd = [bin_path, "serve", "--bundle", bundle, "--host", "127.0.0.1", "--port", str(self.http_port),
-               "--grpc-port", str(self.grpc_port), "--ort-dylib", ort, "--threads", str(threads),
-               "--drain-timeout", str(drain)]
+               "--grpc-port", str(self.grpc_port), "--ort-dylib", ort, "--drain-timeout", str(drain)]
+        if threads is not None:
+            cmd += ["--threads", str(threads)]
+        if workers is not None:
+            cmd += ["--workers", str(workers)]
         if max_batch is not None:
             cmd += ["--max-batch", str(max_batch)]
         if queue_capacity is not None:
@@ -248,7 +260,9 @@ def server_default(bin_path: str, flag: str):
         text = subprocess.run([bin_path, "serve", "--help"], capture_output=True, text=True, timeout=30).stdout
     except (OSError, subprocess.SubprocessError):
         return "default"
-    m = re.search(rf"--{re.escape(flag)} <[A-Z_]+>\s*\n?.*?\[default: ([^\]]+)\]", text, re.S)
+    # the flag's own help block: up to the next line that starts an option
+    m = re.search(rf"--{re.escape(flag)} <[A-Z_]+>(.*?)(?=\n\s*-|\Z)", text, re.S)
+    m = m and re.search(r"\[default: ([^\]]+)\]", m.group(1))
     if not m:
         return "default"
     v = m.group(1)
@@ -356,8 +370,8 @@ def closed_loop(server: Server, body: bytes, concurrency: int, warmup: float, du
                        "max": float(np.max(lat)) if lat else None},
         "server_total_ms_p50": pct([r[3] for r in ok], 50),
         "mean_batch": delta["mean_batch"],
-        # Engine time inside ONNX Runtime over wall time of the window (the engine is one
-        # thread, so this is at most 1).
+        # Engine time inside ONNX Runtime over wall time of the window, summed over the
+        # engine's workers (so at most their number; load_points adds it per worker).
         "ort_busy_fraction": delta["ort_seconds"] / span,
         "metrics_delta": delta,
     }
@@ -445,27 +459,91 @@ def spread(values, nd=2) -> str:
     return f" ({fmt(min(vals), nd)}-{fmt(max(vals), nd)})"
 
 
-def aggregate_points(raw: list[dict]) -> list[dict]:
-    """Rounds of one (mode, concurrency) -> one row: the median of each figure."""
+def aggregate_points(raw: list[dict], modes: list[str]) -> list[dict]:
+    """Rounds of one (mode, concurrency) -> one row: the median of each figure; rows in the
+    order of `modes`, then by concurrency."""
     rows = []
-    keys = sorted({(p["mode"] != "on", p["concurrency"]) for p in raw})
-    for off, c in keys:
-        ps = [p for p in raw if (p["mode"] != "on") == off and p["concurrency"] == c]
+    keys = sorted({(modes.index(p["mode"]), p["concurrency"]) for p in raw})
+    for m, c in keys:
+        ps = [p for p in raw if p["mode"] == modes[m] and p["concurrency"] == c]
         statuses: dict[str, int] = {}
         for p in ps:
             for k, v in p["statuses"].items():
                 statuses[k] = statuses.get(k, 0) + v
         rows.append({
-            "mode": ps[0]["mode"], "max_batch": ps[0]["max_batch"], "concurrency": c, "rounds": len(ps),
+            "mode": ps[0]["mode"], "max_batch": ps[0]["max_batch"], "workers": ps[0].get("workers"),
+            "concurrency": c, "rounds": len(ps),
             "requests_per_s": median(p["requests_per_s"] for p in ps),
             "requests_per_s_rounds": [p["requests_per_s"] for p in ps],
             "frames_per_s": median(p["frames_per_s"] for p in ps),
             "latency_ms": {q: median(p["latency_ms"][q] for p in ps) for q in ("p50", "p95", "p99", "mean")},
             "mean_batch": median(p["mean_batch"] for p in ps),
             "ort_busy_fraction": median(p["ort_busy_fraction"] for p in ps),
+            "ort_busy_per_worker": median(p.get("ort_busy_per_worker") for p in ps),
             "ok": sum(p["ok"] for p in ps), "statuses": statuses,
         })
     return rows
+
+
+def load_points(modes: list[tuple[str, dict]], conc: list[int], rounds: int, body: bytes, args, log_name: str,
+                make_server) -> tuple[list[dict], dict[int, list[dict]]]:
+    """Closed-loop points for two server settings at each concurrency, every round.
+
+    `modes` is [(name, Server keyword arguments)] x 2. At each concurrency of each round the two
+    run back to back (the first one first in odd rounds, the other in even ones, so order
+    effects cancel), so each pair compared was measured within a minute of itself (the
+    machine's other load drifts). Returns the raw points and, per concurrency, one
+    {mode: point} per round."""
+    raw: list[dict] = []
+    pairs: dict[int, list[dict]] = {c: [] for c in conc}
+    for rnd in range(rounds):
+        for c in conc:
+            pair = {}
+            order = list(modes)
+            if rnd % 2:
+                order.reverse()
+            for mode, kw in order:
+                state = machine_state()
+                log(f"round {rnd + 1}/{rounds}: {log_name} {mode}, concurrency {c}")
+                with make_server(log_name, mode, c, kw) as srv:
+                    limits = srv.model().get("limits", {})
+                    p = closed_loop(srv, body, c, args.warmup, args.duration, args.timeout)
+                workers = limits.get("engine_workers") or 1  # absent before --workers existed
+                p.update(mode=mode, round=rnd + 1, state=state, queue_capacity=limits.get("queue_capacity"),
+                         workers=workers, intra_op_threads=limits.get("intra_op_threads"),
+                         ort_busy_per_worker=p["ort_busy_fraction"] / workers)
+                raw.append(p)
+                pair[mode] = p
+                la = p["latency_ms"]
+                log(f"  {p['requests_per_s']:.2f} req/s, p50 {fmt(la['p50'])} ms, p99 {fmt(la['p99'])} ms, "
+                    f"mean batch {fmt(p['mean_batch'], 2)}, workers {workers}, statuses {p['statuses']}")
+            pairs[c].append(pair)
+    return raw, pairs
+
+
+def paired_ratios(pairs: dict[int, list[dict]], a: str, b: str) -> list[dict]:
+    """Per concurrency: a over b for throughput and latency, within each round; medians."""
+    rows = []
+    for c, rounds in pairs.items():
+        r = {"concurrency": c}
+        tp = [ratio(x[a]["requests_per_s"], x[b]["requests_per_s"]) for x in rounds]
+        r["throughput"], r["throughput_rounds"] = median(tp), tp
+        for q in ("p50", "p95", "p99"):
+            v = [ratio(x[a]["latency_ms"][q], x[b]["latency_ms"][q]) for x in rounds]
+            r[q], r[q + "_rounds"] = median(v), v
+        rows.append(r)
+    return rows
+
+
+def scaling(pairs: dict[int, list[dict]], mode: str) -> dict[int, dict]:
+    """Per concurrency: `mode`'s throughput over its own at C = 1, within each round; medians."""
+    if 1 not in pairs:
+        return {}
+    out = {}
+    for c, rounds in pairs.items():
+        v = [ratio(x[mode]["requests_per_s"], one[mode]["requests_per_s"]) for x, one in zip(rounds, pairs[1])]
+        out[c] = {"over_c1": median(v), "rounds": v}
+    return out
 
 
 def markdown(res: dict) -> str:
@@ -486,16 +564,18 @@ def markdown(res: dict) -> str:
     ]
     if res.get("points"):
         lines += ["## Load (closed loop, one keep-alive connection per client)", "",
-                  "Medians over the rounds; req/s range over the rounds in brackets.", "",
-                  "| batching | C | req/s | frames/s | p50 ms | p95 ms | p99 ms | mean batch | ORT busy | non-200 |",
-                  "|---|---|---|---|---|---|---|---|---|---|"]
+                  "Medians over the rounds; req/s range over the rounds in brackets. Engine workers: the "
+                  "server's default. ORT busy: the workers' time inside ONNX Runtime calls over the window, "
+                  "per worker.", "",
+                  "| batching | workers | C | req/s | frames/s | p50 ms | p95 ms | p99 ms | mean batch | ORT busy | non-200 |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
         for p in res["points"]:
             la = p["latency_ms"]
             bad = sum(v for k, v in p["statuses"].items() if k != "200")
-            lines.append(f"| {p['mode']} (max-batch {p['max_batch']}) | {p['concurrency']} | "
+            lines.append(f"| {p['mode']} (max-batch {p['max_batch']}) | {fmt(p.get('workers'))} | {p['concurrency']} | "
                          f"{fmt(p['requests_per_s'], 1)}{spread(p['requests_per_s_rounds'], 1)} | "
                          f"{fmt(p['frames_per_s'], 0)} | {fmt(la['p50'])} | {fmt(la['p95'])} | {fmt(la['p99'])} | "
-                         f"{fmt(p['mean_batch'], 2)} | {fmt(p['ort_busy_fraction'] * 100, 0)}% | {bad} |")
+                         f"{fmt(p['mean_batch'], 2)} | {pct_str(p.get('ort_busy_per_worker'))} | {bad} |")
         lines += ["", "Batching on / off at the same concurrency, paired within each round (the two points of a "
                       "pair run back to back, in alternating order), median over the rounds (range in brackets). Throughput: > 1 is "
                       "better; latency: < 1 is better. At C = 1 both settings do the same work, so that row shows "
@@ -504,6 +584,40 @@ def markdown(res: dict) -> str:
         for r in res["ratios"]["batching_on_over_off"]:
             lines.append(f"| {r['concurrency']} | {fmt(r['throughput'], 2)}{spread(r['throughput_rounds'])} | "
                          f"{fmt(r['p50'], 2)}{spread(r['p50_rounds'])} | {fmt(r['p95'], 2)} | {fmt(r['p99'], 2)} |")
+        lines.append("")
+    if res.get("workers_points"):
+        w = res["workers"]
+        new_workers = next((p["workers"] for p in res["workers_points"] if p["mode"] == "new"), None)
+        lines += ["## Engine workers: the old default against the new one (closed loop)", "",
+                  f"Request: text only, {w['frames']} frames, stages {cfg['stages']}, steps {cfg['steps']}, "
+                  f"guidance {cfg['guidance']}, seed 7, samples 1. *old*: `pmg serve --workers 1 --threads 1` "
+                  f"(one engine thread, the default before `--workers`); *new*: no flags (the defaults: "
+                  f"{fmt(new_workers)} workers, one per core available, 1 intra-op thread each). Both "
+                  "max-batch 8, every other flag default. Medians over the rounds (req/s range in brackets); "
+                  "x C=1: throughput over the same setting's at C = 1, paired within each round.", "",
+                  "| default | workers | C | req/s | x C=1 | frames/s | p50 ms | p95 ms | p99 ms | mean batch | "
+                  "ORT busy | non-200 |", "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+        for p in res["workers_points"]:
+            la = p["latency_ms"]
+            bad = sum(v for k, v in p["statuses"].items() if k != "200")
+            sc = w["scaling"].get(p["mode"], {}).get(str(p["concurrency"]), {})
+            lines.append(f"| {p['mode']} | {fmt(p['workers'])} | {p['concurrency']} | "
+                         f"{fmt(p['requests_per_s'], 1)}{spread(p['requests_per_s_rounds'], 1)} | "
+                         f"{fmt(sc.get('over_c1'), 2)} | {fmt(p['frames_per_s'], 0)} | {fmt(la['p50'])} | "
+                         f"{fmt(la['p95'])} | {fmt(la['p99'])} | {fmt(p['mean_batch'], 2)} | "
+                         f"{pct_str(p.get('ort_busy_per_worker'))} | {bad} |")
+        lines += ["", "New default / old, paired within each round, median over the rounds (range in brackets). "
+                      "Throughput: > 1 is better; latency: < 1 is better.", "",
+                  "| C | req/s new/old | p50 new/old | p95 new/old | p99 new/old |", "|---|---|---|---|---|"]
+        for r in res["ratios"]["workers_new_over_old"]:
+            lines.append(f"| {r['concurrency']} | {fmt(r['throughput'], 2)}{spread(r['throughput_rounds'])} | "
+                         f"{fmt(r['p50'], 2)}{spread(r['p50_rounds'])} | {fmt(r['p95'], 2)} | {fmt(r['p99'], 2)} |")
+        target = w.get("target")
+        if target:
+            lines += ["", f"Issue 11's target: with the default flags, 16 clients get >= 1.5x the throughput of "
+                          f"1 client (same run), with no non-200 answer. Measured: "
+                          f"{fmt(target['over_c1'], 2)}x{spread(target['rounds'])}, {target['non_200']} non-200: "
+                          f"**{'met' if target['met'] else 'not met'}**."]
         lines.append("")
     s = res.get("single")
     if s:
@@ -558,6 +672,10 @@ def markdown(res: dict) -> str:
     return "\n".join(lines)
 
 
+def pct_str(v) -> str:
+    return "-" if v is None else f"{v * 100:.0f}%"
+
+
 def pool_single(rounds: list[dict]) -> dict:
     """Single-request results of several rounds -> one (latencies pooled, per-request means)."""
     if len(rounds) == 1:
@@ -595,7 +713,8 @@ def main(argv=None) -> int:
     ap.add_argument("--ort-dylib", default=None, help="libonnxruntime.so (default: ORT_DYLIB_PATH, else models/.venv's)")
     ap.add_argument("--threads", type=int, default=1,
                     help="ORT intra-op threads per session, service and Python alike (default 1; see "
-                         "docs/performance.md on why not nproc here)")
+                         "docs/performance.md on why not nproc here); not the engine-workers comparison, "
+                         "whose two settings are fixed")
     ap.add_argument("--concurrency", default="1,4,16,32", help="comma-separated client counts")
     ap.add_argument("--max-batch", type=int, default=None,
                     help="--max-batch for 'batching on' (default: the server's own default)")
@@ -611,7 +730,12 @@ def main(argv=None) -> int:
     ap.add_argument("--stages", type=int, default=None, help="default: the bundle's")
     ap.add_argument("--steps", type=int, default=None, help="default: the bundle's")
     ap.add_argument("--guidance", type=float, default=None, help="default: the bundle's")
-    ap.add_argument("--skip-load", action="store_true")
+    ap.add_argument("--workers-frames", type=int, default=120,
+                    help="frames of the engine-workers comparison's text-only request (default 120)")
+    ap.add_argument("--skip-load", action="store_true", help="skip both load comparisons")
+    ap.add_argument("--skip-batching", action="store_true", help="skip the batching on/off load points")
+    ap.add_argument("--skip-workers", action="store_true",
+                    help="skip the engine-workers load points (old default against new)")
     ap.add_argument("--skip-python", action="store_true")
     ap.add_argument("--skip-int8", action="store_true",
                     help="skip the service's int8-vs-fp32 single-request comparison (run when the bundle "
@@ -650,6 +774,12 @@ def main(argv=None) -> int:
     req["guidance"] = args.guidance if args.guidance is not None else defaults["guidance"]
     req["samples"] = 1
     body = json.dumps(req).encode()
+    # The engine-workers comparison's request: issue 11's, text only, 120 frames.
+    motion = manifest.get("motion", {})
+    workers_frames = max(motion.get("min_frames", 1), min(args.workers_frames, motion.get("max_frames", 10**6)))
+    workers_req = {"text": req["text"], "frames": workers_frames, "stages": req["stages"], "steps": req["steps"],
+                   "guidance": req["guidance"], "seed": 7, "samples": 1}
+    workers_body = json.dumps(workers_req).encode()
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -666,9 +796,10 @@ def main(argv=None) -> int:
                    "frames": req["frames"], "keyframes": len(req.get("keyframes") or []), "stages": req["stages"],
                    "steps": req["steps"], "guidance": req["guidance"], "concurrency": conc,
                    "duration_s": args.duration, "warmup_s": args.warmup, "reps_per_round": args.reps,
-                   "smoke": args.smoke, "int8_graphs": int8_graphs, "server_defaults": {
+                   "smoke": args.smoke, "int8_graphs": int8_graphs, "workers_frames": workers_frames,
+                   "server_defaults": {
                        f: server_default(bin_path, f) for f in ("max-batch", "queue-capacity", "max-queue-delay-ms",
-                                                                "max-batch-frames")}},
+                                                                "max-batch-frames", "threads", "workers")}},
         "bin_sha256": sha256(bin_path),
         "machine": machine_info(),
         "git": git_state(),
@@ -679,45 +810,45 @@ def main(argv=None) -> int:
     }
     t_run = time.time()
 
-    # 1. load points ------------------------------------------------------------------------
-    if not args.skip_load:
-        pairs: dict[int, list[tuple[dict, dict]]] = {c: [] for c in conc}
-        # Each round visits every concurrency; at each, on and off run back to back (on first
-        # in odd rounds, off first in even ones), so each pair compared was measured within a
-        # minute of itself (the machine's other load drifts).
-        for rnd in range(rounds):
-            for c in conc:
-                pair = {}
-                order = [("on", args.max_batch), ("off", 1)]
-                if rnd % 2:  # which of the pair goes first alternates, so order effects cancel
-                    order.reverse()
-                for mode, mb in order:
-                    state = machine_state()
-                    log(f"round {rnd + 1}/{rounds}: batching {mode}, concurrency {c}")
-                    with Server(bin_path, str(bundle), ort, args.threads, mb, args.queue_capacity,
-                                logs / f"server-{mode}-c{c}.log") as srv:
-                        info = srv.model()
-                        p = closed_loop(srv, body, c, args.warmup, args.duration, args.timeout)
-                    p.update(mode=mode, round=rnd + 1, state=state,
-                             max_batch=mb if mb is not None else res["config"]["server_defaults"]["max-batch"],
-                             queue_capacity=info.get("limits", {}).get("queue_capacity"))
-                    res["points_raw"].append(p)
-                    pair[mode] = p
-                    la = p["latency_ms"]
-                    log(f"  {p['requests_per_s']:.2f} req/s, p50 {fmt(la['p50'])} ms, p99 {fmt(la['p99'])} ms, "
-                        f"mean batch {fmt(p['mean_batch'], 2)}, statuses {p['statuses']}")
-                pairs[c].append((pair["on"], pair["off"]))
-        res["points"] = aggregate_points(res["points_raw"])
-        rows = []
-        for c in conc:
-            r = {"concurrency": c}
-            tp = [ratio(a["requests_per_s"], b["requests_per_s"]) for a, b in pairs[c]]
-            r["throughput"], r["throughput_rounds"] = median(tp), tp
-            for q in ("p50", "p95", "p99"):
-                v = [ratio(a["latency_ms"][q], b["latency_ms"][q]) for a, b in pairs[c]]
-                r[q], r[q + "_rounds"] = median(v), v
-            rows.append(r)
-        res["ratios"]["batching_on_over_off"] = rows
+    # 1. load points: batching on and off ---------------------------------------------------
+    def batching_server(name, mode, c, kw):
+        return Server(bin_path, str(bundle), ort, args.threads, kw["max_batch"], args.queue_capacity,
+                      logs / f"server-{mode}-c{c}.log")
+
+    if not args.skip_load and not args.skip_batching:
+        raw, pairs = load_points([("on", {"max_batch": args.max_batch}), ("off", {"max_batch": 1})], conc, rounds,
+                                 body, args, "batching", batching_server)
+        default_mb = res["config"]["server_defaults"]["max-batch"]
+        for p in raw:
+            p["max_batch"] = 1 if p["mode"] == "off" else (args.max_batch or default_mb)
+        res["points_raw"] = raw
+        res["points"] = aggregate_points(raw, ["on", "off"])
+        res["ratios"]["batching_on_over_off"] = paired_ratios(pairs, "on", "off")
+
+    # 2. load points: engine workers, the old default against the new --------------------
+    def workers_server(name, mode, c, kw):
+        return Server(bin_path, str(bundle), ort, kw.get("threads"), None, args.queue_capacity,
+                      logs / f"server-workers-{mode}-c{c}.log", workers=kw.get("workers"))
+
+    if not args.skip_load and not args.skip_workers:
+        raw, pairs = load_points([("new", {}), ("old", {"workers": 1, "threads": 1})], conc, rounds,
+                                 workers_body, args, "workers", workers_server)
+        default_mb = res["config"]["server_defaults"]["max-batch"]
+        for p in raw:
+            p["max_batch"] = default_mb
+        res["workers_points_raw"] = raw
+        res["workers_points"] = aggregate_points(raw, ["new", "old"])
+        res["ratios"]["workers_new_over_old"] = paired_ratios(pairs, "new", "old")
+        sc = {m: {str(c): v for c, v in scaling(pairs, m).items()} for m in ("new", "old")}
+        res["workers"] = {"frames": workers_frames, "request": workers_req, "scaling": sc}
+        if 1 in pairs and 16 in pairs:
+            t = sc["new"]["16"]
+            bad = sum(v for p in raw if p["mode"] == "new" and p["concurrency"] in (1, 16)
+                      for k, v in p["statuses"].items() if k != "200")
+            res["workers"]["target"] = {**t, "non_200": bad,
+                                        "met": bool(t["over_c1"] is not None and t["over_c1"] >= 1.5 and bad == 0)}
+        log("workers: new/old throughput " + ", ".join(
+            f"C={r['concurrency']} {fmt(r['throughput'], 2)}x" for r in res["ratios"]["workers_new_over_old"]))
 
     # 2. single request: service, its int8 variant, then Python (never two at once) --------
     py_exe = os.environ.get("PMG_PYTHON", str(ROOT / "models" / ".venv" / "bin" / "python"))
@@ -787,12 +918,13 @@ def main(argv=None) -> int:
 
     # checks (the smoke run's point) -------------------------------------------------------
     problems = []
-    for p in res["points_raw"]:
-        if p["ok"] == 0:
-            problems.append(f"batching {p['mode']} c={p['concurrency']}: no successful request in the window")
-        bad = {k: v for k, v in p["statuses"].items() if k != "200"}
-        if bad:
-            problems.append(f"batching {p['mode']} c={p['concurrency']}: non-200 answers {bad}")
+    for part, points in (("batching", res["points_raw"]), ("workers", res.get("workers_points_raw", []))):
+        for p in points:
+            if p["ok"] == 0:
+                problems.append(f"{part} {p['mode']} c={p['concurrency']}: no successful request in the window")
+            bad = {k: v for k, v in p["statuses"].items() if k != "200"}
+            if bad:
+                problems.append(f"{part} {p['mode']} c={p['concurrency']}: non-200 answers {bad}")
     res["problems"] = problems
 
     path = out / f"{stamp}.json"

@@ -1,12 +1,15 @@
 #!/usr/bin/env bash
 # One command for the pmg benchmark (bench/bench.py; docs/performance.md explains it):
-# throughput and latency at concurrency 1, 4, 16, 32 with batching on and off, the
+# throughput and latency at concurrency 1, 4, 16, 32 with batching on and off, and for
+# the old default engine (--workers 1 --threads 1) against the new one (no flags), the
 # service's single-request latency against the Python reference sampler, and the share
 # of a request spent in ONNX Runtime. Writes bench/results/<date>.json and .md.
 #
-#   bench/run.sh                                   # tiny bundle, ~5 min on 2 cores
-#   bench/run.sh --bundle models/bundles/default   # the real model, ~5 min
-#   bench/run.sh --smoke --out /tmp/bench          # CI: ~20 s, fails on any non-200
+#   bench/run.sh                                   # tiny bundle, ~9 min on 2 cores
+#   bench/run.sh --bundle models/bundles/default   # the real model, ~10 min
+#   bench/run.sh --bundle models/bundles/default --skip-batching --skip-python --skip-int8
+#                                                  # the engine-workers comparison alone
+#   bench/run.sh --smoke --out /tmp/bench          # CI: ~30 s, fails on any non-200
 #   bench/run.sh --help                            # every option
 #
 # The binary is target/release/pmg (built when missing) unless --bin or PMG_BIN says

@@ -250,6 +250,7 @@ def test_blender_imports_the_files_with_the_same_joints(file_responses):
     for (name, fmt), r in zip(keys, results):
         joints = file_responses[name][0]
         err = np.abs(to_pmg_order(r) - joints).max()
+        print(f"Blender vs the JSON joints, {name} {fmt}: max {err * 1e3:.4f} mm")  # pytest -s shows it
         assert r["frames"] == len(joints) and err <= 1e-3, f"{name} {fmt}: {err * 1e3:.3f} mm"
 
 

@@ -80,10 +80,12 @@ spec:
               value: "300"
             - name: PMG_DRAIN_TIMEOUT
               value: "30"
-            # One ONNX Runtime intra-op thread: the engine runs one graph call at
-            # a time, and on 2 cores 1 thread ran 1.3x faster than 2
-            # (docs/performance.md). A pod uses about one core; scale out with
-            # replicas (hpa.yaml), not threads.
+            # One engine worker with one ONNX Runtime intra-op thread: a pod uses
+            # about one core (the CPU request below); scale out with replicas
+            # (hpa.yaml), not workers or threads. Without PMG_WORKERS the server
+            # would start one worker per core of its CPU limit (2).
+            - name: PMG_WORKERS
+              value: "1"
             - name: PMG_THREADS
               value: "1"
             - name: PMG_LOG_FORMAT

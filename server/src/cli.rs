@@ -55,7 +55,9 @@ pub struct ModelArgs {
     #[arg(long, env = "PMG_ORT_DYLIB")]
     pub ort_dylib: Option<PathBuf>,
     /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default, one per
-    /// physical core). 1 by default: on 2 cores it ran 1.3x faster than 2 (docs/performance.md).
+    /// physical core); with `pmg serve`, every worker's sessions get this many. 1 by
+    /// default: on 2 cores it ran 1.3x faster than 2 (docs/performance.md), and the
+    /// workers use the other cores.
     #[arg(long, env = "PMG_THREADS", default_value_t = 1)]
     pub threads: usize,
     /// Run the int8 variants of the graphs that have one.
@@ -85,6 +87,11 @@ pub struct ServeArgs {
     /// gRPC port (0: any free port).
     #[arg(long, env = "PMG_GRPC_PORT", default_value_t = 50051)]
     pub grpc_port: u16,
+    /// Engine workers: each runs jobs on its own ONNX Runtime sessions (--threads
+    /// intra-op threads each), all fed from the one queue. Default (or 0): one per
+    /// CPU core available to the process, CPU affinity and cgroup quota included.
+    #[arg(long, env = "PMG_WORKERS")]
+    pub workers: Option<usize>,
     /// Jobs that may wait for the engine; more get 429 / RESOURCE_EXHAUSTED.
     #[arg(long, env = "PMG_QUEUE_CAPACITY", default_value_t = 64)]
     pub queue_capacity: usize,
@@ -221,10 +228,33 @@ fn load_bundle(model: &ModelArgs) -> Result<Bundle, CliError> {
     })
 }
 
-fn engine_config(model: &ModelArgs, queue_capacity: usize, max_batch: usize) -> EngineConfig {
+/// The CPU cores this process may use: its CPU affinity mask and its cgroup CPU
+/// quota (v1 or v2, rounded down), at least 1. On Linux, the standard library's
+/// `available_parallelism` reads all of these (`cgroups::quota` in
+/// `std/src/sys/thread/unix.rs`, checked for rustc 1.95), so it is not read again
+/// here; a cgroup v2 tree mounted elsewhere than /sys/fs/cgroup goes unseen.
+pub fn available_cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// `--workers`: as given, or one per available core when absent or 0.
+fn workers(flag: Option<usize>, cores: usize) -> usize {
+    match flag {
+        Some(n) if n > 0 => n,
+        _ => cores.max(1),
+    }
+}
+
+fn engine_config(
+    model: &ModelArgs,
+    queue_capacity: usize,
+    workers: usize,
+    max_batch: usize,
+) -> EngineConfig {
     EngineConfig {
         ort_dylib: model.ort_dylib.clone(),
         queue_capacity,
+        workers,
         intra_threads: model.threads,
         int8: model.int8,
         max_batch,
@@ -264,6 +294,7 @@ fn start_engine(
     if warmup {
         match engine.warmup() {
             Ok(w) => tracing::info!(
+                workers = w.workers,
                 jobs = w.jobs,
                 rows = w.rows,
                 frames = w.frames,
@@ -288,10 +319,35 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
     let api_key = api_key(&args)?;
     let bundle = Arc::new(load_bundle(&args.model)?);
     tracing::info!(model_id = bundle.model_id(), dir = %args.model.bundle.display(), "bundle loaded");
+    let cores = available_cores();
+    let workers = workers(args.workers, cores);
+    let threads = args.model.threads;
+    tracing::info!(
+        workers,
+        intra_op_threads = threads,
+        cores,
+        from = if args.workers.is_some_and(|n| n > 0) {
+            "--workers"
+        } else {
+            "the cores available"
+        },
+        "engine workers"
+    );
+    // 0 threads is ONNX Runtime's choice: one per physical core
+    if workers * if threads == 0 { cores } else { threads } > cores {
+        tracing::warn!(
+            workers,
+            intra_op_threads = threads,
+            cores,
+            "workers x intra-op threads exceeds the cores available: the threads will take turns"
+        );
+    }
     let config = ApiConfig {
         body_limit: args.body_limit,
         request_timeout: Duration::from_secs(args.request_timeout),
         queue_capacity: args.queue_capacity,
+        engine_workers: workers,
+        intra_op_threads: threads,
         api_key,
         cors_origins: args.cors_origins.clone(),
         studio: !args.no_studio,
@@ -312,7 +368,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
     let cfg = EngineConfig {
         max_batch_frames: args.max_batch_frames,
         max_queue_delay: Duration::from_millis(args.max_queue_delay_ms),
-        ..engine_config(&args.model, args.queue_capacity, args.max_batch)
+        ..engine_config(&args.model, args.queue_capacity, workers, args.max_batch)
     };
     let warmup = !args.no_warmup;
     let starting = tokio::task::spawn_blocking(move || start_engine(bundle, cfg, warmup));
@@ -445,7 +501,8 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
     let (formats, frames) = (validated.formats, validated.request.frames);
     let samples = validated.request.samples;
 
-    let handle = Engine::start(bundle.clone(), engine_config(&args.model, 1, 1))
+    // one request: one worker, a batch of one
+    let handle = Engine::start(bundle.clone(), engine_config(&args.model, 1, 1, 1))
         .map_err(|e| CliError::Failed(format!("cannot start the engine: {e}")))?;
     let result = engine::generate_blocking(&handle, validated.request);
     handle.shutdown();
@@ -658,9 +715,45 @@ mod tests {
             panic!("not serve")
         };
         assert_eq!((d.max_batch_frames, d.max_queue_delay_ms), (0, 0));
+        assert_eq!((d.workers, d.model.threads), (None, 1));
         assert_eq!(d.model.device, Device::Cpu);
         assert!(d.cors_origins.is_empty() && !d.no_warmup && !d.no_studio);
         assert!(Cli::try_parse_from(["pmg", "serve", "--bundle", "b", "--device", "tpu"]).is_err());
+    }
+
+    #[test]
+    fn workers_default_to_the_cores_available() {
+        assert_eq!(workers(None, 2), 2);
+        assert_eq!(workers(Some(0), 6), 6, "0 is the default too");
+        assert_eq!(workers(Some(3), 2), 3, "the flag wins, even past the cores");
+        assert_eq!(workers(None, 0), 1);
+        let cores = available_cores();
+        assert!(cores >= 1);
+        assert_eq!(
+            cores,
+            std::thread::available_parallelism().unwrap().get(),
+            "the standard library's count, affinity and cgroup quota included"
+        );
+        let cli = Cli::try_parse_from(["pmg", "serve", "--bundle", "b", "--workers", "4"]).unwrap();
+        let Command::Serve(s) = cli.command else {
+            panic!("not serve")
+        };
+        assert_eq!(s.workers, Some(4));
+        assert!(Cli::try_parse_from(["pmg", "serve", "--bundle", "b", "--workers", "-1"]).is_err());
+        // `pmg generate` runs one request: it has no --workers
+        assert!(Cli::try_parse_from([
+            "pmg",
+            "generate",
+            "--bundle",
+            "b",
+            "--text",
+            "t",
+            "--out",
+            "o",
+            "--workers",
+            "2"
+        ])
+        .is_err());
     }
 
     #[test]

@@ -2,7 +2,10 @@
 //! job equals its solo run, batches really form, the batching knobs
 //! (`max_batch`, `max_batch_frames`, `max_queue_delay`) do what they say,
 //! admission is oldest first without starvation, deadlines drop jobs, an
-//! abort drops everything, and the warmup runs a full batch.
+//! abort drops everything, and the warmup runs a full batch. With several
+//! workers: each job still equals its solo run bit for bit, concurrent jobs
+//! spread over the workers, every worker warms up, and shutdown and abort
+//! stop them all.
 
 mod common;
 
@@ -92,6 +95,19 @@ fn flat(r: &GenerateResult) -> Vec<f32> {
     r.samples
         .iter()
         .flat_map(|s| s.joints.iter().flatten().flatten().copied())
+        .collect()
+}
+
+/// Joints and features, as bits (for comparisons that must be exact).
+fn bits(r: &GenerateResult) -> Vec<u32> {
+    let features = r
+        .samples
+        .iter()
+        .flat_map(|s| s.features.iter().flatten().flatten().copied());
+    flat(r)
+        .into_iter()
+        .chain(features)
+        .map(f32::to_bits)
         .collect()
 }
 
@@ -238,15 +254,7 @@ fn batched_jobs_equal_their_solo_runs() {
         "pmg_batch_size observed a call of more than one job ({sum} jobs over {count} calls)"
     );
 
-    let mut backend = Backend::load(
-        &bundle,
-        &BackendConfig {
-            ort_dylib: Some(common::ort_dylib()),
-            intra_threads: 1,
-            ..BackendConfig::default()
-        },
-    )
-    .unwrap();
+    let mut backend = solo_backend(&bundle);
     let mut worst = 0.0f32;
     for (req, got) in reqs.iter().zip(&batched) {
         let solo =
@@ -566,4 +574,186 @@ fn warmup_runs_one_full_batch() {
     assert_eq!(report.rows, 8, "4 jobs x (cond, uncond)");
     assert_eq!((stats.finished, stats.running, stats.queued), (4, 0, 0));
     assert!(METRICS.warmup_seconds.get() > 0.0);
+}
+
+fn solo_backend(bundle: &Bundle) -> Backend {
+    Backend::load(
+        bundle,
+        &BackendConfig {
+            ort_dylib: Some(common::ort_dylib()),
+            intra_threads: 1,
+            ..BackendConfig::default()
+        },
+    )
+    .unwrap()
+}
+
+#[test]
+fn two_workers_give_each_job_its_solo_result_bit_for_bit() {
+    let (bundle, handle) = engine(EngineConfig {
+        workers: 2,
+        ..EngineConfig::default()
+    });
+    let specs = [
+        ("a person walks forward", 40, vec![], 1, 8, 2.5, 21, 1),
+        ("someone jumps twice", 60, vec![10], 3, 6, 3.0, 22, 2),
+        ("a person turns around", 30, vec![0, 29], 2, 4, 2.0, 23, 1),
+        (
+            "a person runs in a circle and stops",
+            196,
+            vec![0, 100],
+            4,
+            5,
+            1.0,
+            24,
+            1,
+        ),
+        ("waves", 50, vec![5, 25, 45], 3, 7, 4.0, 25, 3),
+        ("a person sits down", 120, vec![], 2, 6, 2.5, 26, 1),
+        ("kicks with the left leg", 80, vec![79], 1, 9, 3.5, 27, 2),
+    ];
+    let reqs: Vec<GenerateRequest> = specs
+        .into_iter()
+        .map(
+            |(text, frames, keyframes, stages, steps, guidance, seed, samples)| {
+                let mut r = build(
+                    &bundle,
+                    &Spec {
+                        text,
+                        frames,
+                        keyframes,
+                        stages,
+                        steps,
+                        guidance,
+                        seed,
+                        samples,
+                    },
+                );
+                r.want_features = true;
+                r
+            },
+        )
+        .collect();
+    // Two start alone (one per worker); the rest join them mid-flight, so each
+    // worker batches a different, changing set of jobs.
+    let mut rxs: Vec<_> = reqs[..2]
+        .iter()
+        .map(|r| handle.submit(r.clone()).unwrap())
+        .collect();
+    for rx in &mut rxs {
+        first_stage(rx);
+    }
+    rxs.extend(reqs[2..].iter().map(|r| handle.submit(r.clone()).unwrap()));
+    let got: Vec<GenerateResult> = rxs.iter_mut().map(wait).collect();
+    let stats = settled(&handle);
+    assert_eq!(stats.finished, reqs.len() as u64, "{stats:?}");
+    assert_eq!(
+        stats.max_busy_workers, 2,
+        "both workers ran jobs: {stats:?}"
+    );
+    assert!(stats.batched_calls > 0, "batches formed: {stats:?}");
+
+    let mut backend = solo_backend(&bundle);
+    for (req, got) in reqs.iter().zip(&got) {
+        let solo =
+            engine::run_single(&mut backend, &bundle, req, NoiseSource::Seeded(req.seed)).unwrap();
+        assert_eq!(got.samples.len(), req.samples);
+        assert!(got.samples[0].features.is_some());
+        assert!(
+            bits(&solo) == bits(got),
+            "{:?}: on two workers vs solo, max difference {:e}",
+            req.text,
+            max_abs(&flat(&solo), &flat(got))
+        );
+    }
+    println!("two workers: every job equals its solo run bit for bit; {stats:?}");
+}
+
+#[test]
+fn concurrent_jobs_spread_over_the_workers() {
+    // Two jobs on two workers run one each (on two cores), not batched on one:
+    // whichever worker takes the first leaves the second to the idle one.
+    let (bundle, handle) = engine(EngineConfig {
+        workers: 2,
+        ..EngineConfig::default()
+    });
+    let two_stages = |seed| GenerateRequest {
+        stages: 2,
+        ..simple(&bundle, 120, 30, seed)
+    };
+    let mut a = handle.submit(two_stages(1)).unwrap();
+    let mut b = handle.submit(two_stages(2)).unwrap();
+    wait(&mut a);
+    wait(&mut b);
+    let stats = settled(&handle);
+    assert_eq!(stats.max_busy_workers, 2, "{stats:?}");
+    assert_eq!(stats.max_jobs_per_call, 1, "never batched: {stats:?}");
+    assert_eq!(stats.finished, 2);
+}
+
+#[test]
+fn every_worker_warms_up_on_a_full_batch() {
+    let (bundle, handle) = engine(EngineConfig {
+        workers: 2,
+        max_batch: 3,
+        queue_capacity: 1,
+        ..EngineConfig::default()
+    });
+    let report = handle.warmup().expect("warmup");
+    assert_eq!((report.jobs, report.workers), (3, 2));
+    let stats = settled(&handle);
+    assert_eq!(stats.max_jobs_per_call, 3, "{stats:?}");
+    assert_eq!(stats.finished, 6, "{stats:?}");
+    // ... and then serve
+    wait(&mut handle.submit(simple(&bundle, 40, 3, 1)).unwrap());
+    assert_eq!(settled(&handle).finished, 7);
+}
+
+#[test]
+fn shutdown_and_abort_stop_every_worker() {
+    // shutdown: what was accepted still finishes, on both workers
+    let (bundle, handle) = engine(EngineConfig {
+        workers: 2,
+        max_batch: 1,
+        ..EngineConfig::default()
+    });
+    let mut rxs: Vec<_> = (0..3)
+        .map(|i| handle.submit(simple(&bundle, 40, 6, i)).unwrap())
+        .collect();
+    handle.shutdown();
+    assert_eq!(
+        handle.submit(simple(&bundle, 40, 2, 9)).unwrap_err(),
+        SubmitError::ShuttingDown
+    );
+    for rx in &mut rxs {
+        wait(rx);
+    }
+    handle.join();
+    assert!(handle.is_finished());
+    assert_eq!(handle.stats().finished, 3);
+
+    // abort: two running (one per worker), one queued; all dropped
+    let (bundle, handle) = engine(EngineConfig {
+        workers: 2,
+        max_batch: 1,
+        ..EngineConfig::default()
+    });
+    let mut running: Vec<_> = (0..2)
+        .map(|_| handle.submit(long(&bundle)).unwrap())
+        .collect();
+    let mut queued = handle.submit(long(&bundle)).unwrap();
+    for rx in &mut running {
+        first_stage(rx);
+    }
+    assert_eq!((handle.running_jobs(), handle.queue_depth()), (2, 1));
+    handle.abort();
+    for rx in running.iter_mut().chain([&mut queued]) {
+        while let Some(ev) = rx.blocking_recv() {
+            assert!(matches!(ev, JobEvent::Stage(_)), "no answer after an abort");
+        }
+    }
+    handle.join();
+    assert!(handle.is_finished());
+    let stats = handle.stats();
+    assert_eq!((stats.running, stats.queued, stats.finished), (0, 0, 0));
 }

@@ -23,6 +23,7 @@ fn pmg() -> Command {
         .env_remove("PMG_API_KEY_FILE")
         .env_remove("PMG_CORS_ORIGIN")
         .env_remove("PMG_DEVICE")
+        .env_remove("PMG_WORKERS")
         .env("RUST_LOG", "info");
     cmd
 }
@@ -204,6 +205,18 @@ fn sse_events(text: &str) -> Vec<(String, Value)> {
 #[tokio::test(flavor = "multi_thread")]
 async fn sigterm_drains_in_flight_work_then_exits_zero() {
     let mut served = Served::start(&["--drain-timeout", "120"], &[]);
+    // by default, one engine worker per core available
+    let started = served.wait_log("engine started", 5);
+    let cores = std::thread::available_parallelism().unwrap().get();
+    assert_eq!(
+        (
+            &started["fields"]["workers"],
+            &started["fields"]["intra_op_threads"]
+        ),
+        (&Value::from(cores), &Value::from(1)),
+        "{started}"
+    );
+
     // the warmup ran before readiness
     let messages = served.messages();
     let warm = messages.iter().position(|m| m == "warmup done");
@@ -322,6 +335,7 @@ async fn flags_and_variables_reach_the_server() {
         ],
         &[
             ("PMG_MAX_QUEUE_DELAY_MS", "7"),
+            ("PMG_WORKERS", "3"),
             ("PMG_CORS_ORIGIN", "https://a.example,https://b.example"),
         ],
     );
@@ -339,13 +353,15 @@ async fn flags_and_variables_reach_the_server() {
             &f["max_batch"],
             &f["max_batch_frames"],
             &f["max_queue_delay_ms"],
-            &f["device"]
+            &f["device"],
+            &f["workers"],
         ),
         (
             &Value::from(3),
             &Value::from(5000),
             &Value::from(7),
-            &Value::from("cpu")
+            &Value::from("cpu"),
+            &Value::from(3),
         ),
         "{started}"
     );
@@ -360,6 +376,12 @@ async fn flags_and_variables_reach_the_server() {
         .await
         .unwrap();
     assert_eq!(r.status(), reqwest::StatusCode::OK);
+    let limits = r.json::<Value>().await.unwrap()["limits"].clone();
+    assert_eq!(
+        (&limits["engine_workers"], &limits["intra_op_threads"]),
+        (&Value::from(3), &Value::from(1)),
+        "{limits}"
+    );
     for origin in ["https://a.example", "https://b.example"] {
         let r = common::http()
             .get(served.url("/healthz"))

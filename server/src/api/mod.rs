@@ -47,6 +47,10 @@ pub struct ApiConfig {
     pub request_timeout: Duration,
     /// Engine queue capacity, reported by `GET /v1/model`.
     pub queue_capacity: usize,
+    /// Engine workers and the intra-op threads of each one's sessions, reported by
+    /// `GET /v1/model` (the engine's own settings; `pmg serve` sets both).
+    pub engine_workers: usize,
+    pub intra_op_threads: usize,
     /// When set, `/v1/*` and `pmg.v1.MotionGenerator` require `Bearer <key>`.
     pub api_key: Option<ApiKey>,
     /// Origins allowed by CORS (`*`: any); empty: no CORS headers at all.
@@ -61,6 +65,8 @@ impl Default for ApiConfig {
             body_limit: DEFAULT_BODY_LIMIT,
             request_timeout: Duration::from_secs(300),
             queue_capacity: 64,
+            engine_workers: 1,
+            intra_op_threads: 1,
             api_key: None,
             cors_origins: Vec::new(),
             studio: true,
@@ -291,7 +297,7 @@ impl Server {
     /// the requests in flight finish (probes read 503, new requests get 503
     /// `shutting_down`), for up to `drain`. Whatever is still running then is
     /// dropped by the engine (its clients get `shutting_down`). Then the ports
-    /// close and the engine thread is joined.
+    /// close and the engine's workers are joined.
     pub async fn stop(self, drain: Duration) -> Result<(), ServeError> {
         self.begin_shutdown().await;
         let engine = self.state.engine.get().cloned();
@@ -377,6 +383,8 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "body_limit_bytes": config.body_limit,
             "request_timeout_ms": config.request_timeout.as_millis() as u64,
             "queue_capacity": config.queue_capacity,
+            "engine_workers": config.engine_workers,
+            "intra_op_threads": config.intra_op_threads,
             "api_key_required": config.api_key.is_some(),
         },
         "text_encoder": {

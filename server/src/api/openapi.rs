@@ -380,6 +380,8 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                             "body_limit_bytes": {"type": "integer"},
                             "request_timeout_ms": {"type": "integer"},
                             "queue_capacity": {"type": "integer"},
+                            "engine_workers": {"type": "integer", "description": "Engine workers: each runs jobs on its own ONNX Runtime sessions, all fed from one queue."},
+                            "intra_op_threads": {"type": "integer", "description": "ONNX Runtime intra-op threads per session (0: ONNX Runtime's choice)."},
                             "api_key_required": {"type": "boolean", "description": "Whether /v1/* needs `Authorization: Bearer <key>`."}
                         }
                     },

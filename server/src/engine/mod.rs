@@ -1,12 +1,22 @@
-//! The engine: a thread that owns the ONNX Runtime sessions and runs every admitted
-//! job, batched at the step level.
+//! The engine: worker threads, each owning its own ONNX Runtime sessions, that run
+//! the admitted jobs batched at the step level, all fed from one queue.
 //!
 //! - `job`: one request's state machine and per-row math (slots, CFG, UniPC, output).
-//! - `batch`: the tick that packs all runnable jobs into one padded call per graph.
-//! - `queue`: admission (oldest first, job and cell budgets, the queue delay).
+//! - `batch`: the tick that packs a worker's runnable jobs into one padded call per graph.
+//! - `queue`: admission (oldest first, job and cell budgets, the queue delay, the
+//!   balance between workers).
 //! - here: the public handle (bounded queue, deadlines, cancellation, shutdown,
-//!   warmup, stats) and the thread loop, plus [`run_single`]/[`run_batch`], which
+//!   warmup, stats) and the worker loop, plus [`run_single`]/[`run_batch`], which
 //!   drive the same tick without a thread (the CLI and the parity tests).
+//!
+//! Why several workers rather than one with more intra-op threads: the model's calls
+//! are small (2 to 16 rows), so a second intra-op thread costs more in hand-offs than
+//! it gains, and on one thread a call's cost grows nearly with its rows, so batching
+//! saves only the per-call overhead (docs/performance.md). N workers of one intra-op
+//! thread each run N jobs on N cores, as Triton's instance groups do. A job stays on
+//! the worker that admitted it, and its numbers depend neither on the worker nor on
+//! its batch: every worker opens the same graphs with the same settings, and padding
+//! is exact.
 //!
 //! Front ends talk to the engine only through [`EngineHandle::submit`] and friends:
 //! a bounded queue (full -> [`SubmitError::QueueFull`], which they map to 429) and
@@ -34,7 +44,7 @@ pub use crate::noise::NoiseSource;
 pub use job::{Trace, KIND_EARLIER, KIND_GIVEN, KIND_NONE, KIND_PAD};
 
 use batch::Batcher;
-use job::{End, Job, Sink};
+use job::{End, Footprint, Job, Sink};
 use queue::Limits;
 
 /// Engine settings.
@@ -44,7 +54,11 @@ pub struct EngineConfig {
     pub ort_dylib: Option<PathBuf>,
     /// Jobs that may wait for the engine; more -> [`SubmitError::QueueFull`].
     pub queue_capacity: usize,
-    /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default).
+    /// Worker threads, each with its own sessions and batch, all taking jobs from
+    /// the one queue (0 is taken as 1). The batching limits apply per worker.
+    pub workers: usize,
+    /// Intra-op threads per ONNX Runtime session (0: ONNX Runtime's default); every
+    /// worker's sessions get this many.
     pub intra_threads: usize,
     /// Run the int8 variants of the graphs that have one.
     pub int8: bool,
@@ -67,6 +81,7 @@ impl Default for EngineConfig {
         EngineConfig {
             ort_dylib: None,
             queue_capacity: 64,
+            workers: 1,
             intra_threads: 0,
             int8: false,
             max_batch: 8,
@@ -99,7 +114,7 @@ pub enum EngineError {
     Submit(#[from] SubmitError),
     #[error("the engine stopped before the job finished")]
     Disconnected,
-    #[error("cannot start the engine thread: {0}")]
+    #[error("cannot start an engine thread: {0}")]
     Thread(String),
 }
 
@@ -147,9 +162,11 @@ pub struct EngineStats {
     pub max_rows_per_call: usize,
     /// Largest padded `rows x target slots` of a call.
     pub max_cells_per_call: usize,
+    /// The most workers that had jobs at the same time.
+    pub max_busy_workers: usize,
 }
 
-/// The engine's own counters, shared by its thread and its handles.
+/// The engine's own counters, shared by its workers and its handles.
 #[derive(Debug, Default)]
 pub(crate) struct Counters {
     admitted: AtomicU64,
@@ -163,6 +180,7 @@ pub(crate) struct Counters {
     max_jobs_per_call: AtomicUsize,
     max_rows_per_call: AtomicUsize,
     max_cells_per_call: AtomicUsize,
+    max_busy_workers: AtomicUsize,
 }
 
 impl Counters {
@@ -202,28 +220,64 @@ impl Counters {
             max_jobs_per_call: getu(&self.max_jobs_per_call),
             max_rows_per_call: getu(&self.max_rows_per_call),
             max_cells_per_call: getu(&self.max_cells_per_call),
+            max_busy_workers: getu(&self.max_busy_workers),
         }
     }
 }
 
-/// The queue between the handles and the engine thread.
-#[derive(Default)]
+/// The queue between the handles and the workers, and what each worker runs.
 struct InboxState {
     jobs: VecDeque<Job>,
-    /// No more submissions (shutdown); the engine exits once the queue and its
+    /// Per worker: jobs that only it may take (the warmup's: every worker must run
+    /// a full batch on its own sessions once).
+    pinned: Vec<VecDeque<Job>>,
+    /// Per worker: the jobs it runs as of its last step boundary, which the others
+    /// balance against; `None` once it has stopped.
+    loads: Vec<Option<Vec<Footprint>>>,
+    /// No more submissions (shutdown); each worker exits once the queue and its
     /// running jobs are done.
     closed: bool,
     /// Drop everything and exit now.
     abort: bool,
 }
 
-#[derive(Default)]
+impl InboxState {
+    /// Jobs waiting to be admitted, pinned ones included.
+    fn queued(&self) -> usize {
+        self.jobs.len() + self.pinned.iter().map(VecDeque::len).sum::<usize>()
+    }
+
+    /// Worker `me` runs `running`: record it for the others (and the stats).
+    fn report(&mut self, me: usize, running: Vec<Footprint>, counters: &Counters) {
+        self.loads[me] = Some(running);
+        let busy = self
+            .loads
+            .iter()
+            .filter(|l| l.as_ref().is_some_and(|l| !l.is_empty()))
+            .count();
+        counters.max_busy_workers.fetch_max(busy, Ordering::Relaxed);
+    }
+}
+
 struct Inbox {
     state: Mutex<InboxState>,
     wake: Condvar,
 }
 
 impl Inbox {
+    fn new(workers: usize) -> Inbox {
+        Inbox {
+            state: Mutex::new(InboxState {
+                jobs: VecDeque::new(),
+                pinned: (0..workers).map(|_| VecDeque::new()).collect(),
+                loads: vec![Some(Vec::new()); workers],
+                closed: false,
+                abort: false,
+            }),
+            wake: Condvar::new(),
+        }
+    }
+
     fn lock(&self) -> MutexGuard<'_, InboxState> {
         self.state.lock().unwrap_or_else(|p| p.into_inner())
     }
@@ -236,13 +290,13 @@ struct Shared {
     counters: Arc<Counters>,
     shutting_down: AtomicBool,
     next_id: AtomicU64,
-    thread: Mutex<Option<std::thread::JoinHandle<()>>>,
+    threads: Mutex<Vec<std::thread::JoinHandle<()>>>,
     schedules: Mutex<std::collections::HashMap<usize, Arc<crate::unipc::Schedule>>>,
 }
 
 impl Drop for Shared {
-    /// The last handle is gone: no one can submit any more, so the engine thread
-    /// finishes what it has and exits.
+    /// The last handle is gone: no one can submit any more, so the workers finish
+    /// what they have and exit.
     fn drop(&mut self) {
         self.inbox.lock().closed = true;
         self.inbox.wake.notify_all();
@@ -267,7 +321,10 @@ impl std::fmt::Debug for EngineHandle {
 /// What the start-up warmup ran.
 #[derive(Debug, Clone, Copy)]
 pub struct WarmupReport {
+    /// Jobs of the batch that each worker ran.
     pub jobs: usize,
+    /// Workers that each ran that batch on their own sessions.
+    pub workers: usize,
     /// Rows of the largest denoiser call it made.
     pub rows: usize,
     pub frames: usize,
@@ -277,26 +334,30 @@ pub struct WarmupReport {
 pub struct Engine;
 
 impl Engine {
-    /// Open the sessions (on the calling thread, so load errors come back here),
-    /// encode the empty text once, and start the engine thread.
+    /// Open every worker's sessions (load errors come back here), encode the empty
+    /// text once per worker, and start the workers.
     pub fn start(bundle: Arc<Bundle>, cfg: EngineConfig) -> Result<EngineHandle, EngineError> {
-        let mut backend = Backend::load(
-            &bundle,
-            &BackendConfig {
-                ort_dylib: cfg.ort_dylib.clone(),
-                intra_threads: cfg.intra_threads,
-                int8: cfg.int8,
-                device: cfg.device,
-            },
-        )?;
+        let n = cfg.workers.max(1);
+        let backend_cfg = BackendConfig {
+            ort_dylib: cfg.ort_dylib.clone(),
+            intra_threads: cfg.intra_threads,
+            int8: cfg.int8,
+            device: cfg.device,
+        };
         let counters = Arc::new(Counters::default());
-        let mut batcher = Batcher::new(bundle.clone(), false, counters.clone());
-        batcher
-            .ensure_uncond(&mut backend)
-            .map_err(EngineError::Failed)?;
-        let inbox = Arc::new(Inbox::default());
+        let mut workers = Vec::with_capacity(n);
+        for mut backend in load_backends(&bundle, &backend_cfg, n)? {
+            let mut batcher = Batcher::new(bundle.clone(), false, counters.clone());
+            batcher
+                .ensure_uncond(&mut backend)
+                .map_err(EngineError::Failed)?;
+            workers.push((backend, batcher));
+        }
+        let inbox = Arc::new(Inbox::new(n));
         let limits = cfg.limits();
         tracing::info!(
+            workers = n,
+            intra_op_threads = cfg.intra_threads,
             max_batch = limits.max_batch,
             max_batch_frames = limits.max_cells,
             max_queue_delay_ms = limits.max_delay.as_millis() as u64,
@@ -311,35 +372,91 @@ impl Engine {
             counters: counters.clone(),
             shutting_down: AtomicBool::new(false),
             next_id: AtomicU64::new(1),
-            thread: Mutex::new(None),
+            threads: Mutex::new(Vec::with_capacity(n)),
             schedules: Mutex::new(Default::default()),
         });
-        let th = std::thread::Builder::new()
-            .name("pmg-engine".into())
-            .spawn(move || engine_loop(backend, batcher, inbox, counters, limits))
-            .map_err(|e| EngineError::Thread(e.to_string()))?;
-        *shared.thread.lock().unwrap_or_else(|p| p.into_inner()) = Some(th);
+        for (me, (backend, batcher)) in workers.into_iter().enumerate() {
+            let worker = Worker {
+                me,
+                backend,
+                batcher,
+                inbox: inbox.clone(),
+                counters: counters.clone(),
+                limits,
+            };
+            // On an error the workers already started see the queue closed (the
+            // handle is dropped) and exit.
+            let th = std::thread::Builder::new()
+                .name(format!("pmg-engine-{me}"))
+                .spawn(move || worker.run())
+                .map_err(|e| EngineError::Thread(e.to_string()))?;
+            shared
+                .threads
+                .lock()
+                .unwrap_or_else(|p| p.into_inner())
+                .push(th);
+        }
         Ok(EngineHandle { shared })
     }
 }
 
-/// What the engine thread does next.
+/// `n` sets of sessions, opened at the same time (each takes a core while ONNX
+/// Runtime optimizes the graphs). Each worker gets its own: `Session::run` takes
+/// `&mut self`, so sessions are never shared between threads.
+fn load_backends(
+    bundle: &Bundle,
+    cfg: &BackendConfig,
+    n: usize,
+) -> Result<Vec<Backend>, EngineError> {
+    if n == 1 {
+        return Ok(vec![Backend::load(bundle, cfg)?]);
+    }
+    std::thread::scope(|scope| {
+        let loads = (0..n)
+            .map(|i| {
+                std::thread::Builder::new()
+                    .name(format!("pmg-load-{i}"))
+                    .spawn_scoped(scope, || Backend::load(bundle, cfg))
+                    .map_err(|e| EngineError::Thread(e.to_string()))
+            })
+            .collect::<Result<Vec<_>, _>>()?;
+        loads
+            .into_iter()
+            .map(|h| match h.join() {
+                Ok(backend) => Ok(backend?),
+                Err(_) => Err(EngineError::Thread(
+                    "opening a worker's sessions panicked".into(),
+                )),
+            })
+            .collect()
+    })
+}
+
+/// What a worker does next.
 enum Next {
     Admit(Vec<Job>),
     Abort,
     Stop,
 }
 
-/// Between two ticks: drop queued jobs that are gone, then admit what the
-/// limits allow. Blocks while the engine is idle and nothing may start yet.
-fn next_jobs(inbox: &Inbox, counters: &Counters, batcher: &Batcher, limits: &Limits) -> Next {
-    let mut st = inbox.lock();
+/// Between two ticks of worker `me`: report what it runs, drop queued jobs that
+/// are gone, then admit what the limits and the balance between workers allow (its
+/// pinned jobs first). Blocks while the worker is idle and nothing may start yet.
+fn next_jobs(
+    me: usize,
+    inbox: &Inbox,
+    counters: &Counters,
+    batcher: &Batcher,
+    limits: &Limits,
+) -> Next {
+    let mut guard = inbox.lock();
     loop {
+        let st = &mut *guard;
         if st.abort {
             return Next::Abort;
         }
         let now = Instant::now();
-        st.jobs.retain_mut(|j| {
+        let mut keep = |j: &mut Job| {
             if j.drop_if_left(now) {
                 counters.record_end(j.end);
                 METRICS.queue_depth.dec();
@@ -347,26 +464,44 @@ fn next_jobs(inbox: &Inbox, counters: &Counters, batcher: &Batcher, limits: &Lim
             } else {
                 true
             }
-        });
+        };
+        st.jobs.retain_mut(&mut keep);
+        st.pinned[me].retain_mut(&mut keep);
         let running = batcher.footprints();
-        let plan = queue::plan(&running, st.jobs.iter().map(Job::footprint), limits);
+        st.report(me, running.clone(), counters);
         let waited = st
             .jobs
             .front()
             .map(|j| now.saturating_duration_since(j.submitted()));
-        if let Some(w) = waited {
-            if queue::admit_now(&plan, w, st.closed, limits) {
-                let jobs: Vec<Job> = st.jobs.drain(..plan.admit).collect();
-                METRICS.queue_depth.sub(jobs.len() as i64);
-                return Next::Admit(jobs);
-            }
+        let admit = if !st.pinned[me].is_empty() {
+            // not held back: they are all queued at once
+            let pinned = st.pinned[me].iter().map(Job::footprint);
+            let plan = queue::plan_among(&running, &[], pinned, limits);
+            Some(st.pinned[me].drain(..plan.admit).collect::<Vec<Job>>())
+        } else if let Some(w) = waited {
+            let others: Vec<&[Footprint]> = (st.loads.iter().enumerate())
+                .filter(|&(i, _)| i != me)
+                .filter_map(|(_, load)| load.as_deref())
+                .collect();
+            let waiting = st.jobs.iter().map(Job::footprint);
+            let plan = queue::plan_among(&running, &others, waiting, limits);
+            queue::admit_now(&plan, w, st.closed, limits)
+                .then(|| st.jobs.drain(..plan.admit).collect())
+        } else {
+            None
+        };
+        if let Some(jobs) = admit.filter(|j| !j.is_empty()) {
+            METRICS.queue_depth.sub(jobs.len() as i64);
+            let load = running.into_iter().chain(jobs.iter().map(Job::footprint));
+            st.report(me, load.collect(), counters);
+            return Next::Admit(jobs);
         }
         if !batcher.is_idle() {
             return Next::Admit(Vec::new());
         }
-        st = match waited {
+        guard = match waited {
             None if st.closed => return Next::Stop,
-            None => inbox.wake.wait(st).unwrap_or_else(|p| p.into_inner()),
+            None => inbox.wake.wait(guard).unwrap_or_else(|p| p.into_inner()),
             Some(w) => {
                 let left = limits
                     .max_delay
@@ -374,7 +509,7 @@ fn next_jobs(inbox: &Inbox, counters: &Counters, batcher: &Batcher, limits: &Lim
                     .max(Duration::from_millis(1));
                 inbox
                     .wake
-                    .wait_timeout(st, left)
+                    .wait_timeout(guard, left)
                     .unwrap_or_else(|p| p.into_inner())
                     .0
             }
@@ -382,48 +517,85 @@ fn next_jobs(inbox: &Inbox, counters: &Counters, batcher: &Batcher, limits: &Lim
     }
 }
 
-fn engine_loop(
-    mut backend: Backend,
-    mut batcher: Batcher,
+/// One worker: its sessions, its batch, and the shared queue.
+struct Worker {
+    me: usize,
+    backend: Backend,
+    batcher: Batcher,
     inbox: Arc<Inbox>,
     counters: Arc<Counters>,
     limits: Limits,
-) {
-    loop {
-        match next_jobs(&inbox, &counters, &batcher, &limits) {
-            Next::Stop => break,
-            Next::Abort => {
-                let queued: Vec<Job> = inbox.lock().jobs.drain(..).collect();
-                for _ in &queued {
-                    METRICS.queue_depth.dec();
-                    counters.record_end(Some(End::Failed));
-                }
-                let running = batcher.jobs.len();
-                batcher.abort_all();
-                tracing::warn!(
-                    queued = queued.len(),
-                    running,
-                    "engine aborted: unfinished jobs dropped"
-                );
-                break;
-            }
-            Next::Admit(jobs) => {
-                for job in jobs {
-                    batcher.push(job);
-                }
-            }
-        }
-        if batcher.is_idle() {
-            continue;
-        }
-        let tick =
-            std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| batcher.tick(&mut backend)));
-        if tick.is_err() {
-            tracing::error!("engine tick panicked; failing the jobs in flight");
-            batcher.fail_all("internal error in the engine");
-        }
+}
+
+/// Marks a worker stopped when its loop ends, a panic included, so that the
+/// others no longer leave jobs for it.
+struct Stopped<'a> {
+    inbox: &'a Inbox,
+    me: usize,
+}
+
+impl Drop for Stopped<'_> {
+    fn drop(&mut self) {
+        self.inbox.lock().loads[self.me] = None;
     }
-    tracing::info!("engine thread stopped");
+}
+
+impl Worker {
+    fn run(mut self) {
+        let me = self.me;
+        let _stopped = Stopped {
+            inbox: &self.inbox,
+            me,
+        };
+        loop {
+            let next = next_jobs(me, &self.inbox, &self.counters, &self.batcher, &self.limits);
+            match next {
+                Next::Stop => break,
+                Next::Abort => {
+                    let queued: Vec<Job> = {
+                        let mut st = self.inbox.lock();
+                        let mut queued: Vec<Job> = st.jobs.drain(..).collect();
+                        for pinned in &mut st.pinned {
+                            queued.extend(pinned.drain(..));
+                        }
+                        queued
+                    };
+                    for _ in &queued {
+                        METRICS.queue_depth.dec();
+                        self.counters.record_end(Some(End::Failed));
+                    }
+                    let running = self.batcher.jobs.len();
+                    self.batcher.abort_all();
+                    tracing::warn!(
+                        worker = me,
+                        queued = queued.len(),
+                        running,
+                        "engine aborted: unfinished jobs dropped"
+                    );
+                    break;
+                }
+                Next::Admit(jobs) => {
+                    for job in jobs {
+                        self.batcher.push(job);
+                    }
+                }
+            }
+            if self.batcher.is_idle() {
+                continue;
+            }
+            let (batcher, backend) = (&mut self.batcher, &mut self.backend);
+            let tick =
+                std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| batcher.tick(backend)));
+            if tick.is_err() {
+                tracing::error!(
+                    worker = me,
+                    "engine tick panicked; failing the jobs in flight"
+                );
+                self.batcher.fail_all("internal error in the engine");
+            }
+        }
+        tracing::info!(worker = me, "engine worker stopped");
+    }
 }
 
 impl EngineHandle {
@@ -455,7 +627,7 @@ impl EngineHandle {
         opts: SubmitOptions,
     ) -> Result<mpsc::Receiver<JobEvent>, SubmitError> {
         let (job, rx) = self.make_job(req, opts)?;
-        self.enqueue(vec![job], false)?;
+        self.enqueue(vec![(None, job)], false)?;
         Ok(rx)
     }
 
@@ -504,27 +676,34 @@ impl EngineHandle {
         Ok((job, erx))
     }
 
-    /// Queue `jobs` together (all or none); `force` ignores the capacity.
-    fn enqueue(&self, jobs: Vec<Job>, force: bool) -> Result<(), SubmitError> {
+    /// Queue `jobs` together (all or none), each for any worker (`None`) or for
+    /// one; `force` ignores the capacity.
+    fn enqueue(&self, jobs: Vec<(Option<usize>, Job)>, force: bool) -> Result<(), SubmitError> {
         let mut st = self.shared.inbox.lock();
         if st.closed {
             return Err(SubmitError::ShuttingDown);
         }
-        if !force && st.jobs.len() + jobs.len() > self.shared.config.queue_capacity.max(1) {
+        if !force && st.queued() + jobs.len() > self.shared.config.queue_capacity.max(1) {
             return Err(SubmitError::QueueFull);
         }
         METRICS.queue_depth.add(jobs.len() as i64);
-        st.jobs.extend(jobs);
+        for (worker, job) in jobs {
+            match worker {
+                Some(w) => st.pinned[w].push_back(job),
+                None => st.jobs.push_back(job),
+            }
+        }
         drop(st);
         self.shared.inbox.wake.notify_all();
         Ok(())
     }
 
-    /// Run one generation at the largest batch before taking traffic, so the first
-    /// requests do not pay ONNX Runtime's first-run costs (and a batch that does not
-    /// fit in memory fails now, not under load): `max_batch` jobs of one sample,
-    /// a typical length (120 frames within the bundle's range), no keyframes, one
-    /// stage of two steps. Blocking; call outside async code.
+    /// Run one generation at the largest batch on every worker before taking
+    /// traffic, so the first requests do not pay ONNX Runtime's first-run costs (and
+    /// a batch that does not fit in memory fails now, not under load): per worker,
+    /// `max_batch` jobs of one sample pinned to it, a typical length (120 frames
+    /// within the bundle's range), no keyframes, one stage of two steps. The
+    /// workers warm up at the same time. Blocking; call outside async code.
     pub fn warmup(&self) -> Result<WarmupReport, EngineError> {
         let bundle = self.shared.bundle.clone();
         let m = &bundle.manifest;
@@ -535,11 +714,12 @@ impl EngineHandle {
             .or_else(|_| bundle.tokenize(""))
             .map_err(|e| EngineError::Invalid(format!("warmup text: {e}")))?;
         let n = self.shared.config.max_batch.max(1);
+        let workers = self.workers();
         let t0 = Instant::now();
-        let mut jobs = Vec::with_capacity(n);
-        let mut receivers = Vec::with_capacity(n);
+        let mut jobs = Vec::with_capacity(n * workers);
+        let mut receivers = Vec::with_capacity(n * workers);
         let mut rows_per_job = 0;
-        for i in 0..n {
+        for (w, i) in (0..workers).flat_map(|w| (0..n).map(move |i| (w, i))) {
             let req = GenerateRequest {
                 text: text.into(),
                 token_ids: token_ids.clone(),
@@ -556,7 +736,7 @@ impl EngineHandle {
             };
             let (job, rx) = self.make_job(req, SubmitOptions::default())?;
             rows_per_job = job.footprint().rows;
-            jobs.push(job);
+            jobs.push((Some(w), job));
             receivers.push(rx);
         }
         self.enqueue(jobs, true)?;
@@ -572,6 +752,7 @@ impl EngineHandle {
         METRICS.warmup_seconds.set(elapsed.as_secs_f64());
         Ok(WarmupReport {
             jobs: n,
+            workers,
             rows: self.stats().max_rows_per_call.max(rows_per_job),
             frames,
             elapsed,
@@ -586,12 +767,17 @@ impl EngineHandle {
         &self.shared.config
     }
 
-    /// Jobs waiting to be admitted.
-    pub fn queue_depth(&self) -> usize {
-        self.shared.inbox.lock().jobs.len()
+    /// Worker threads (each with its own sessions).
+    pub fn workers(&self) -> usize {
+        self.shared.config.workers.max(1)
     }
 
-    /// Jobs admitted and not yet finished.
+    /// Jobs waiting to be admitted.
+    pub fn queue_depth(&self) -> usize {
+        self.shared.inbox.lock().queued()
+    }
+
+    /// Jobs admitted and not yet finished, over all workers.
     pub fn running_jobs(&self) -> usize {
         self.shared.counters.running.load(Ordering::Relaxed)
     }
@@ -602,7 +788,7 @@ impl EngineHandle {
     }
 
     /// Stop taking work; jobs already accepted (queued or running) still finish, then
-    /// the engine thread exits. Non-blocking; see [`join`](Self::join).
+    /// the workers exit. Non-blocking; see [`join`](Self::join).
     pub fn shutdown(&self) {
         self.shared.shutting_down.store(true, Ordering::SeqCst);
         self.shared.inbox.lock().closed = true;
@@ -610,7 +796,7 @@ impl EngineHandle {
     }
 
     /// Stop now: queued and running jobs are dropped at the next step (their
-    /// receivers see the channel close), then the thread exits.
+    /// receivers see the channel close), then the workers exit.
     pub fn abort(&self) {
         self.shared.shutting_down.store(true, Ordering::SeqCst);
         {
@@ -625,24 +811,27 @@ impl EngineHandle {
         self.shared.shutting_down.load(Ordering::SeqCst)
     }
 
-    /// Whether the engine thread has exited.
+    /// Whether every worker has exited.
     pub fn is_finished(&self) -> bool {
-        match &*self.shared.thread.lock().unwrap_or_else(|p| p.into_inner()) {
-            Some(h) => h.is_finished(),
-            None => true,
-        }
+        let threads = self
+            .shared
+            .threads
+            .lock()
+            .unwrap_or_else(|p| p.into_inner());
+        threads.iter().all(|h| h.is_finished())
     }
 
-    /// Block until the engine thread has exited (after [`shutdown`](Self::shutdown)).
+    /// Block until every worker has exited (after [`shutdown`](Self::shutdown)).
     /// Call from a blocking context (e.g. `tokio::task::spawn_blocking`).
     pub fn join(&self) {
-        let h = self
-            .shared
-            .thread
-            .lock()
-            .unwrap_or_else(|p| p.into_inner())
-            .take();
-        if let Some(h) = h {
+        let threads = std::mem::take(
+            &mut *self
+                .shared
+                .threads
+                .lock()
+                .unwrap_or_else(|p| p.into_inner()),
+        );
+        for h in threads {
             let _ = h.join();
         }
     }
@@ -670,7 +859,7 @@ pub fn wait_blocking(rx: &mut mpsc::Receiver<JobEvent>) -> Result<GenerateResult
     }
 }
 
-/// Everything one job produced when run without the engine thread.
+/// Everything one job produced when run without a worker thread.
 #[derive(Debug, Clone)]
 pub struct RunOutput {
     pub result: GenerateResult,
@@ -680,7 +869,7 @@ pub struct RunOutput {
 }
 
 /// Run one request to completion on `backend`, on this thread, with the given noise.
-/// The same job code and tick as the engine thread.
+/// The same job code and tick as the workers.
 pub fn run_single(
     backend: &mut Backend,
     bundle: &Arc<Bundle>,
@@ -702,7 +891,7 @@ pub fn run_single_traced(
         .expect("one output per request")
 }
 
-/// Run several requests together, batched exactly as the engine thread batches
+/// Run several requests together, batched exactly as a worker batches
 /// concurrent jobs (all admitted at once). One output per request, in order.
 pub fn run_batch(
     backend: &mut Backend,

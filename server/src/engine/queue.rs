@@ -11,6 +11,15 @@
 //! so that jobs arriving close together start together (one text-encoder and one
 //! FSD call, steps in lockstep). With a delay of 0 (the default) jobs are
 //! admitted at the first step boundary after they arrive.
+//!
+//! With several workers (each its own sessions and batch, all fed from this one
+//! queue), a worker also stops before a job that another worker running fewer
+//! jobs could take: two clients on two workers then run one each, on two cores,
+//! instead of batched on one while the other idles (on one intra-op thread a
+//! call's cost grows nearly with its rows, so spreading beats batching until
+//! every worker is busy). Ties are allowed, so an idle worker always may start
+//! the oldest job. What is left behind is not waited for: the batch counts as
+//! full for the queue delay.
 
 use std::time::Duration;
 
@@ -46,33 +55,80 @@ pub(crate) fn cells(jobs: impl IntoIterator<Item = Footprint>) -> usize {
     rows * slots
 }
 
-/// Oldest-first admission of `waiting` (in queue order) next to `running`.
+/// Oldest-first admission of `waiting` (in queue order) next to `running`, for
+/// a single worker.
+#[cfg(test)]
 pub(crate) fn plan(
     running: &[Footprint],
     waiting: impl IntoIterator<Item = Footprint>,
     limits: &Limits,
 ) -> Plan {
-    let max_batch = limits.max_batch.max(1);
-    let mut jobs = running.len();
-    let mut rows: usize = running.iter().map(|f| f.rows).sum();
-    let mut slots = running.iter().map(|f| f.slots).max().unwrap_or(0);
+    plan_among(running, &[], waiting, limits)
+}
+
+/// What a batch holds, and whether one more job fits in it.
+#[derive(Debug, Clone, Copy)]
+struct Batch {
+    jobs: usize,
+    rows: usize,
+    slots: usize,
+}
+
+impl Batch {
+    fn of(running: &[Footprint]) -> Batch {
+        Batch {
+            jobs: running.len(),
+            rows: running.iter().map(|f| f.rows).sum(),
+            slots: running.iter().map(|f| f.slots).max().unwrap_or(0),
+        }
+    }
+
+    /// The batch with `f` added, if the limits allow it.
+    fn with(self, f: Footprint, limits: &Limits) -> Option<Batch> {
+        if self.jobs >= limits.max_batch.max(1) {
+            return None;
+        }
+        let (rows, slots) = (self.rows + f.rows, self.slots.max(f.slots));
+        // a job alone always fits: an oversized job runs by itself
+        if limits.max_cells > 0 && self.jobs > 0 && rows * slots > limits.max_cells {
+            return None;
+        }
+        Some(Batch {
+            jobs: self.jobs + 1,
+            rows,
+            slots,
+        })
+    }
+}
+
+/// Oldest-first admission of `waiting` (in queue order) next to `running`, by
+/// one worker while the other workers run `others` (what each last reported).
+/// It stops at the first job that does not fit, or that a worker running fewer
+/// jobs could take.
+pub(crate) fn plan_among(
+    running: &[Footprint],
+    others: &[&[Footprint]],
+    waiting: impl IntoIterator<Item = Footprint>,
+    limits: &Limits,
+) -> Plan {
+    let mut batch = Batch::of(running);
     let mut admit = 0;
     for f in waiting {
-        if jobs >= max_batch {
+        let Some(next) = batch.with(f, limits) else {
+            return Plan { admit, full: true };
+        };
+        let lighter = others
+            .iter()
+            .any(|o| o.len() < batch.jobs && Batch::of(o).with(f, limits).is_some());
+        if lighter {
             return Plan { admit, full: true };
         }
-        let (r, s) = (rows + f.rows, slots.max(f.slots));
-        // a job alone always fits: an oversized job runs by itself
-        if limits.max_cells > 0 && jobs > 0 && r * s > limits.max_cells {
-            return Plan { admit, full: true };
-        }
-        (rows, slots) = (r, s);
-        jobs += 1;
+        batch = next;
         admit += 1;
     }
     Plan {
         admit,
-        full: jobs >= max_batch,
+        full: batch.jobs >= limits.max_batch.max(1),
     }
 }
 
@@ -194,6 +250,66 @@ mod tests {
                 full: true
             }
         );
+    }
+
+    #[test]
+    fn workers_share_the_queue_evenly() {
+        let l = limits(8, 0);
+        let w = [fp(2, 40); 4];
+        // both idle: either may start the oldest job (ties), but not a second
+        // one while the other still has none
+        assert_eq!(
+            plan_among(&[], &[&[]], w, &l),
+            Plan {
+                admit: 1,
+                full: true
+            }
+        );
+        // the other took one: one more each
+        assert_eq!(plan_among(&[], &[&[fp(2, 40)]], w, &l).admit, 2);
+        assert_eq!(plan_among(&[fp(2, 40)], &[&[fp(2, 40)]], w, &l).admit, 1);
+        // three workers, one busy: the idle two split the queue
+        assert_eq!(
+            plan_among(&[], &[&[fp(2, 40); 3], &[]], w, &l).admit,
+            1,
+            "left for the other idle worker"
+        );
+        // a lighter worker holds a job back only if the job fits there: with a
+        // budget of 200 cells, a 50-slot job fits next to two 10-slot rows
+        // (3 x 50 = 150) but not next to a job of two 90-slot rows (2 x 90 =
+        // 180 now, 3 x 90 = 270 with it)
+        let budget = limits(8, 200);
+        let two_small = [fp(1, 10); 2];
+        let job = [fp(1, 50)];
+        assert_eq!(
+            plan_among(&two_small, &[&[fp(2, 90)]], job, &budget).admit,
+            1
+        );
+        assert_eq!(
+            plan_among(&two_small, &[&[fp(1, 10)]], job, &budget),
+            Plan {
+                admit: 0,
+                full: true
+            }
+        );
+        // nobody else: the single-worker plan
+        assert_eq!(plan_among(&[], &[], w, &l), plan(&[], w, &l));
+    }
+
+    #[test]
+    fn a_balanced_share_starts_without_the_delay() {
+        // what the balance leaves to another worker is not waited for
+        let l = Limits {
+            max_batch: 4,
+            max_cells: 0,
+            max_delay: Duration::from_secs(5),
+        };
+        let p = plan_among(&[], &[&[]], [fp(2, 40); 2], &l);
+        assert_eq!(p.admit, 1);
+        assert!(admit_now(&p, Duration::ZERO, false, &l));
+        // one job and another idle worker: the batch could still grow, so it waits
+        let p = plan_among(&[], &[&[]], [fp(2, 40)], &l);
+        assert!(!admit_now(&p, Duration::ZERO, false, &l));
     }
 
     #[test]
