@@ -365,7 +365,7 @@ def closed_loop(server: Server, body: bytes, concurrency: int, warmup: float, du
         "statuses": statuses,
         "requests_per_s": len(ok) / span,
         "frames_per_s": sum(r[4] for r in ok) / span,
-        "latency_ms": {"p50": pct(lat, 50), "p95": pct(lat, 95), "p99": pct(lat, 99),
+        "latency_ms": {"p50": pct(lat, 50), "p90": pct(lat, 90), "p95": pct(lat, 95), "p99": pct(lat, 99),
                        "mean": float(np.mean(lat)) if lat else None,
                        "max": float(np.max(lat)) if lat else None},
         "server_total_ms_p50": pct([r[3] for r in ok], 50),

@@ -11,6 +11,8 @@
 #                                                  # the engine-workers comparison alone
 #   bench/run.sh --smoke --out /tmp/bench          # CI: ~30 s, fails on any non-200
 #   bench/run.sh --help                            # every option
+#   bench/run.sh --paper                           # the paper-size model, timed (bench/paper.py), ~17 min
+#   bench/run.sh --paper --help                    # its options
 #
 # The binary is target/release/pmg (built when missing) unless --bin or PMG_BIN says
 # otherwise; ONNX Runtime is ORT_DYLIB_PATH, else the models/.venv onnxruntime wheel's
@@ -26,5 +28,9 @@ if [ "$want_bin" = 1 ] && [ -z "${PMG_BIN:-}" ] && [ ! -x target/release/pmg ]; 
   echo "bench/run.sh: building target/release/pmg" >&2
   bash scripts/web-deps.sh >&2
   cargo build --release --locked -p pmg-server >&2
+fi
+if [ "${1:-}" = "--paper" ]; then
+  shift
+  exec "$py" bench/paper.py "$@"
 fi
 exec "$py" bench/bench.py "$@"

@@ -60,14 +60,17 @@ def weights_sha256(state: dict) -> str:
     return h.hexdigest()
 
 
-def build_checkpoint(path: Path, seed: int = SEED) -> Path:
-    """Write a pmg-checkpoint/1 of the seeded random tiny model (EMA = weights) to path."""
+def build_checkpoint(path: Path, seed: int = SEED, config: dict | None = None,
+                     command: str = "pmg-tiny-bundle") -> Path:
+    """Write a pmg-checkpoint/1 of the seeded random tiny model (EMA = weights) to path.
+
+    `config`: another full config dict (name, model, text, ...) to build at other sizes the
+    same way (bench/paper_bundle.py: the paper's); `command` goes into the provenance."""
     from pmg import data as pdata
     from pmg.text import load_text_encoder
     from pmg.config import Config
 
-    config = tiny_config()
-    cfg = Config.from_dict(config)
+    cfg = Config.from_dict(tiny_config() if config is None else config)
     enc = load_text_encoder(cfg.text.kind, **cfg.text.encoder_kwargs())
     cfg.model.text_dim = enc.dim
     config = cfg.to_dict()
@@ -93,7 +96,7 @@ def build_checkpoint(path: Path, seed: int = SEED) -> Path:
             "attribution": "none: procedural motions, no captured data",
         },
         "provenance": {
-            "command": "pmg-tiny-bundle",
+            "command": command,
             "random_init": True,
             "seed": seed,
             "steps": 0,
