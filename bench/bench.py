@@ -706,6 +706,18 @@ def pool_single(rounds: list[dict]) -> dict:
     return out
 
 
+def point_problems(point: dict, name: str) -> list[str]:
+    """What is wrong with one load point (no successful answer in its window, or any
+    answer that is not a 200), each message starting with ``name``."""
+    out = []
+    if point["ok"] == 0:
+        out.append(f"{name}: no successful request in the window")
+    bad = {k: v for k, v in point["statuses"].items() if k != "200"}
+    if bad:
+        out.append(f"{name}: non-200 answers {bad}")
+    return out
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--bin", default=os.environ.get("PMG_BIN", str(ROOT / "target" / "release" / "pmg")))
@@ -920,11 +932,7 @@ def main(argv=None) -> int:
     problems = []
     for part, points in (("batching", res["points_raw"]), ("workers", res.get("workers_points_raw", []))):
         for p in points:
-            if p["ok"] == 0:
-                problems.append(f"{part} {p['mode']} c={p['concurrency']}: no successful request in the window")
-            bad = {k: v for k, v in p["statuses"].items() if k != "200"}
-            if bad:
-                problems.append(f"{part} {p['mode']} c={p['concurrency']}: non-200 answers {bad}")
+            problems += point_problems(p, f"{part} {p['mode']} c={p['concurrency']}")
     res["problems"] = problems
 
     path = out / f"{stamp}.json"

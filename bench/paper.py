@@ -313,11 +313,7 @@ def main(argv=None) -> int:
 
     problems = []
     for p in res["load_raw"]:
-        if p["ok"] == 0:
-            problems.append(f"{p['setting']} c={p['concurrency']} round {p['round']}: no successful request in the window")
-        bad = {k: v for k, v in p["statuses"].items() if k != "200"}
-        if bad:
-            problems.append(f"{p['setting']} c={p['concurrency']} round {p['round']}: non-200 answers {bad}")
+        problems += B.point_problems(p, f"{p['setting']} c={p['concurrency']} round {p['round']}")
     res["problems"] = problems
 
     path = out / f"{stamp}-paper.json"
