@@ -172,7 +172,7 @@ class Server:
 
     def __init__(self, bin_path: str, bundle: str, ort: str, threads: int | None, max_batch: int | None,
                  queue_capacity: int | None, log_path: Path, drain: int = 5, int8: bool = False,
-                 workers: int | None = None):
+                 workers: int | None = None, no_stage_cache: bool = False):
         """`None` for threads, max_batch, queue_capacity or workers: the server's default."""
         self.http_port, self.grpc_port = free_port(), free_port()
         while self.grpc_port == self.http_port:
@@ -189,6 +189,8 @@ class Server:
             cmd += ["--queue-capacity", str(queue_capacity)]
         if int8:
             cmd += ["--int8"]
+        if no_stage_cache:
+            cmd += ["--no-stage-cache"]
         self.cmd = cmd
         self.drain = drain
         self.log_path = log_path

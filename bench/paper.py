@@ -16,7 +16,8 @@ frame 98 by default), text "a person walks forward and then stands still", seed 
 The settings (--settings): *old* `--workers 1 --threads 1` (the default before --workers),
 *new* no flags (one worker per core, one intra-op thread each), *w1t2* `--workers 1 --threads
 2` (one request on both cores), *int8* `--int8` (the new default on the int8 graphs); also
-available: *int8-w1t2* `--int8 --workers 1 --threads 2`.
+available: *int8-w1t2* `--int8 --workers 1 --threads 2`, and *old-unsplit* / *new-unsplit*, old
+and new with `--no-stage-cache` (the unsplit denoiser: what the stage graphs save).
 
 Per round (--rounds, 2) and setting (the order reversed in every other round): a fresh `pmg
 serve`, --single-warmup unmeasured requests and --reps measured ones from one client, one
@@ -61,6 +62,9 @@ SETTINGS = {
     "w1t2": ("--workers 1 --threads 2", {"workers": 1, "threads": 2}),
     "int8": ("--int8", {"int8": True}),
     "int8-w1t2": ("--int8 --workers 1 --threads 2", {"workers": 1, "threads": 2, "int8": True}),
+    # the stage graphs' saving (prepare once per stage, then step) against the unsplit denoiser
+    "old-unsplit": ("--workers 1 --threads 1 --no-stage-cache", {"workers": 1, "threads": 1, "no_stage_cache": True}),
+    "new-unsplit": ("--no-stage-cache", {"no_stage_cache": True}),
 }
 DEFAULT_SETTINGS = "old,new,w1t2,int8"
 SIZE_FLAGS = ("d_model", "layers", "fsd_layers", "tgb_layers", "heads", "ffn")
@@ -230,7 +234,7 @@ def main(argv=None) -> int:
         kw = SETTINGS[name][1]
         return B.Server(bin_path, bdir, ort, kw.get("threads"), None, None,
                         out / "logs" / f"paper-{name}-{what}-r{rnd}.log", int8=kw.get("int8", False),
-                        workers=kw.get("workers"))
+                        workers=kw.get("workers"), no_stage_cache=kw.get("no_stage_cache", False))
 
     for rnd in range(1, args.rounds + 1):
         order = names if rnd % 2 else names[::-1]

@@ -75,6 +75,8 @@ def test_model_endpoint_describes_the_exported_bundle(server, exported):
     assert status == 200
     manifest = json.loads((exported / "manifest.json").read_text())
     assert body["model_id"] == manifest["model_id"]
+    # an exported bundle has the stage graphs, and the service runs them by default
+    assert {"prepare", "step"} <= set(manifest["graphs"]) and body["limits"]["stage_graphs"] is True
 
 
 def _keyframed_request(**extra) -> tuple[dict, np.ndarray, np.ndarray]:

@@ -1,6 +1,6 @@
 """The model bundle: a directory with manifest.json, tokenizer.json, three ONNX graphs
-(optionally their int8 variants) and golden/ fixtures (docs/contract.md section 4,
-docs/bundle.md).
+(optionally their int8 variants, and the denoiser split in two: `prepare` and `step`)
+and golden/ fixtures (docs/contract.md section 4, docs/bundle.md).
 
 ``write_manifest(dir, manifest)`` fills in the sha256 of every file and writes
 manifest.json; ``load_bundle(dir)`` checks a bundle and returns a :class:`Bundle`. Every
@@ -21,6 +21,7 @@ import numpy as np
 __all__ = [
     "FORMAT",
     "GRAPHS",
+    "STAGE_GRAPHS",
     "BundleError",
     "Bundle",
     "sha256_file",
@@ -33,6 +34,9 @@ __all__ = [
 FORMAT = "pmg-bundle/1"
 MANIFEST = "manifest.json"
 GRAPHS = ("text_encoder", "fsd", "denoiser")
+# Optional, both or neither: the denoiser split at the stage boundary (what its steps
+# share is computed once per stage). An engine may run them instead of `denoiser`.
+STAGE_GRAPHS = ("prepare", "step")
 FEATURE_DIM = 267
 JOINTS = 22
 TEXT_KINDS = ("minilm-l6-v2", "clip-vit-b32", "tiny-random")
@@ -88,7 +92,7 @@ class BundleError(Exception):
 class Bundle:
     root: Path
     manifest: dict
-    paths: dict  # "text_encoder" | "fsd" | "denoiser" | "tokenizer" -> Path
+    paths: dict  # "text_encoder" | "fsd" | "denoiser" | "tokenizer" (| "prepare" | "step") -> Path
     int8_paths: dict  # graph name -> Path, for the graphs that have an int8 variant
     mean: np.ndarray  # float32 [267]
     std: np.ndarray  # float32 [267]
@@ -110,9 +114,15 @@ class Bundle:
     def golden_dir(self) -> Path:
         return self.root / "golden"
 
+    @property
+    def has_stage_graphs(self) -> bool:
+        return all(g in self.paths for g in STAGE_GRAPHS)
+
     def graph_path(self, name: str, int8: bool = False) -> Path:
-        if name not in GRAPHS:
-            raise KeyError(f"unknown graph {name!r}; graphs: {', '.join(GRAPHS)}")
+        if name not in GRAPHS + STAGE_GRAPHS:
+            raise KeyError(f"unknown graph {name!r}; graphs: {', '.join(GRAPHS + STAGE_GRAPHS)}")
+        if name not in self.paths:
+            raise BundleError(MANIFEST + f":graphs.{name}", "is not in this bundle")
         if int8:
             if name not in self.int8_paths:
                 raise BundleError(MANIFEST + f":graphs.{name}", "has no int8 variant")
@@ -263,7 +273,11 @@ def check_manifest(m: dict) -> None:
         raise _err("normalization.std", f"must be > 0 everywhere (dim {int(np.argmin(std > 0))} is not)")
     _vector(m, "keyframe", "contact_height", 4)
 
-    for g in GRAPHS:
+    present = [g for g in STAGE_GRAPHS if g in m["graphs"]]
+    if present and len(present) != len(STAGE_GRAPHS):
+        raise _err("graphs", f"has {present[0]!r} without {[g for g in STAGE_GRAPHS if g not in present][0]!r}: "
+                   "the stage graphs come as a pair")
+    for g in GRAPHS + tuple(present):
         entry = m["graphs"][g]
         if not isinstance(entry, dict) or "file" not in entry:
             raise _err(f"graphs.{g}", "must be an object with a 'file'")
@@ -295,7 +309,8 @@ def load_bundle(root: str | os.PathLike, verify_hashes: bool = True) -> Bundle:
 
     files = m["files"]
     needed = {m["text_encoder"]["tokenizer"]: "text_encoder.tokenizer"}
-    for g in GRAPHS:
+    graphs = [g for g in GRAPHS + STAGE_GRAPHS if g in m["graphs"]]
+    for g in graphs:
         needed[m["graphs"][g]["file"]] = f"graphs.{g}.file"
         if "int8" in m["graphs"][g]:
             needed[m["graphs"][g]["int8"]] = f"graphs.{g}.int8"
@@ -311,9 +326,9 @@ def load_bundle(root: str | os.PathLike, verify_hashes: bool = True) -> Bundle:
             if got != want:
                 raise BundleError(rel, f"sha256 mismatch: manifest says {want}, file has {got}")
 
-    paths = {g: root / m["graphs"][g]["file"] for g in GRAPHS}
+    paths = {g: root / m["graphs"][g]["file"] for g in graphs}
     paths["tokenizer"] = root / m["text_encoder"]["tokenizer"]
-    int8 = {g: root / m["graphs"][g]["int8"] for g in GRAPHS if "int8" in m["graphs"][g]}
+    int8 = {g: root / m["graphs"][g]["int8"] for g in graphs if "int8" in m["graphs"][g]}
     return Bundle(
         root=root,
         manifest=m,

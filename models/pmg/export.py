@@ -3,14 +3,16 @@
     pmg-export --checkpoint RUN/checkpoint.pt --out DIR [--clip-checkpoint PATH] [--int8]
 
 Writes into DIR: text_encoder.onnx, fsd.onnx, denoiser.onnx (torch.onnx dynamo exporter,
-opset 18, every batch and length axis dynamic), tokenizer.json (truncation and padding
+opset 18, every batch and length axis dynamic), prepare.onnx and step.onnx (the denoiser
+split at the stage boundary; not for residual-over-interpolation models), tokenizer.json (truncation and padding
 off), golden/ (six reference cases of the Python sampler) and manifest.json (sha256 of
 every file, training provenance). Optionally *.int8.onnx (dynamic int8 quantization),
 each measured against fp32.
 
 Export checks, all fatal (ExportCheckError): every graph's ONNX Runtime output matches
 PyTorch within 1e-4 max abs on padded batches (B >= 3, rows of different lengths), each
-row of a padded batch matches that row run alone, the ONNX Runtime sampler reproduces
+row of a padded batch matches that row run alone, step(prepare(...)) matches the unsplit
+denoiser within 1e-5, the ONNX Runtime sampler reproduces
 every golden case of the PyTorch sampler, and the written bundle loads.
 
 The bundle is built in a temporary directory next to DIR and moved into place only when
@@ -34,7 +36,7 @@ import numpy as np
 import torch
 from torch import nn
 
-from pmg.bundle import GRAPHS, load_bundle, sha256_file, write_manifest
+from pmg.bundle import GRAPHS, STAGE_GRAPHS, load_bundle, sha256_file, write_manifest
 from pmg.model import PMGModel, load_checkpoint
 from pmg.partition import stage_of_frames
 from pmg.motion import DEFAULT_CONTACT_HEIGHT, FPS, NUM_JOINTS, PMG_DIM
@@ -46,13 +48,17 @@ __all__ = ["ExportCheckError", "export_bundle", "export_graph", "export_graphs",
 OPSET = 18
 PARITY_TOL = 1e-4  # ONNX Runtime vs PyTorch, max abs, per graph
 GOLDEN_TOL = 1e-4  # ONNX Runtime sampler vs PyTorch sampler on the golden cases
+STAGE_TOL = 1e-5  # step(prepare(...)) vs the unsplit denoiser, both ONNX Runtime, max abs
 
 INPUTS = {
     "text_encoder": ["input_ids", "attention_mask"],
     "fsd": ["text", "text_valid", "cond", "cond_pos", "cond_kind"],
     "denoiser": ["x", "x_pos", "x_valid", "t", "cond", "cond_pos", "cond_kind", "semantics", "text_valid"],
+    "prepare": ["cond", "cond_pos", "cond_kind", "semantics"],
+    "step": ["x", "x_pos", "x_valid", "t", "cond_kind", "frame_kv", "text_kv", "text_valid"],
 }
-OUTPUTS = {"text_encoder": ["token_features"], "fsd": ["semantics"], "denoiser": ["x0"]}
+OUTPUTS = {"text_encoder": ["token_features"], "fsd": ["semantics"], "denoiser": ["x0"],
+           "prepare": ["frame_kv", "text_kv"], "step": ["x0"]}
 # dynamic axes of every input (contract section 4)
 AXES = {
     "input_ids": ("B", "L"), "attention_mask": ("B", "L"),
@@ -60,6 +66,7 @@ AXES = {
     "cond": ("B", "C"), "cond_pos": ("B", "C"), "cond_kind": ("B", "C"),
     "x": ("B", "G"), "x_pos": ("B", "G"), "x_valid": ("B", "G"), "t": ("B",),
     "semantics": ("B", "L"),
+    "frame_kv": ("B", "C"), "text_kv": ("B", "L"),
 }
 
 # Six golden cases (contract section 5): 0, 1 and 3 given frames, each with K = 1 and 3.
@@ -116,6 +123,30 @@ class DenoiserGraph(nn.Module):
         return self.model.denoise(x, x_pos, x_valid, t, cond, cond_pos, cond_kind, semantics, text_valid)
 
 
+class PrepareGraph(nn.Module):
+    def __init__(self, model: PMGModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, cond, cond_pos, cond_kind, semantics):
+        return self.model.prepare(cond, cond_pos, cond_kind, semantics)
+
+
+class StepGraph(nn.Module):
+    def __init__(self, model: PMGModel):
+        super().__init__()
+        self.model = model
+
+    def forward(self, x, x_pos, x_valid, t, cond_kind, frame_kv, text_kv, text_valid):
+        return self.model.step(x, x_pos, x_valid, t, cond_kind, frame_kv, text_kv, text_valid)
+
+
+def has_stage_graphs(model: PMGModel) -> bool:
+    """The split needs every denoiser input but x_pos to stay fixed within a stage; the
+    residual-over-interpolation base reads cond at x_pos, so those models export unsplit."""
+    return not model.config.residual_lerp
+
+
 def _rows(lengths, width):
     return np.arange(width)[None, :] < np.asarray(lengths)[:, None]
 
@@ -161,23 +192,33 @@ def example_inputs(model: PMGModel, enc: TextEncoder, seed: int = 0, batch: str 
 
     with torch.no_grad():
         sem = model.semantics(*(torch.from_numpy(a) for a in (feats, text_valid, cond, cond_pos, cond_kind))).numpy()
+        frame_kv, text_kv = (a.numpy() for a in model.prepare(
+            *(torch.from_numpy(a) for a in (cond, cond_pos, cond_kind, sem))))
     return {
         "text_encoder": {"input_ids": ids, "attention_mask": mask},
         "fsd": {"text": feats, "text_valid": text_valid, "cond": cond, "cond_pos": cond_pos, "cond_kind": cond_kind},
         "denoiser": {"x": x, "x_pos": x_pos, "x_valid": x_valid, "t": t, "cond": cond, "cond_pos": cond_pos,
                      "cond_kind": cond_kind, "semantics": sem, "text_valid": text_valid},
+        "prepare": {"cond": cond, "cond_pos": cond_pos, "cond_kind": cond_kind, "semantics": sem},
+        "step": {"x": x, "x_pos": x_pos, "x_valid": x_valid, "t": t, "cond_kind": cond_kind,
+                 "frame_kv": frame_kv, "text_kv": text_kv, "text_valid": text_valid},
         "lengths": {"L": mask.sum(1), "C": np.asarray(c_len), "G": np.asarray(g_len)},
     }
 
 
 def _graph_modules(model: PMGModel, enc: TextEncoder) -> dict:
-    return {"text_encoder": TextEncoderGraph(enc).eval(), "fsd": FsdGraph(model).eval(),
+    mods = {"text_encoder": TextEncoderGraph(enc).eval(), "fsd": FsdGraph(model).eval(),
             "denoiser": DenoiserGraph(model).eval()}
+    if has_stage_graphs(model):
+        mods.update(prepare=PrepareGraph(model).eval(), step=StepGraph(model).eval())
+    return mods
 
 
-def _torch_run(module: nn.Module, feeds: dict, names: list[str]) -> np.ndarray:
+def _torch_run(module: nn.Module, feeds: dict, names: list[str]) -> list[np.ndarray]:
+    """Every output of the module, in contract order."""
     with torch.no_grad():
-        return module(*(torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in names)).float().numpy()
+        out = module(*(torch.from_numpy(np.ascontiguousarray(feeds[n])) for n in names))
+    return [o.float().numpy() for o in (out if isinstance(out, tuple) else (out,))]
 
 
 def _dims(max_tokens: int) -> dict:
@@ -218,10 +259,11 @@ def export_graph(graph: str, module: nn.Module, example, path: Path, max_tokens:
 
 
 def export_graphs(model: PMGModel, enc: TextEncoder, out: Path) -> dict:
-    """Export the three graphs into out/; returns {graph: Path}."""
+    """Export the three graphs (and the stage graphs where the model has them) into out/;
+    returns {graph: Path}."""
     mods = _graph_modules(model, enc)
     ex = example_inputs(model, enc, batch="export")
-    return {g: export_graph(g, mods[g], ex[g], Path(out) / f"{g}.onnx", enc.max_tokens) for g in GRAPHS}
+    return {g: export_graph(g, m, ex[g], Path(out) / f"{g}.onnx", enc.max_tokens) for g, m in mods.items()}
 
 
 def strip_debug_metadata(path: Path) -> None:
@@ -265,9 +307,10 @@ _ONNX_TYPES = {1: "f32", 7: "i64", 9: "bool"}
 _WANT_TYPES = {
     "input_ids": "i64", "attention_mask": "i64", "token_features": "f32", "text": "f32", "text_valid": "bool",
     "cond": "f32", "cond_pos": "i64", "cond_kind": "i64", "semantics": "f32", "x": "f32", "x_pos": "i64",
-    "x_valid": "bool", "t": "i64", "x0": "f32",
+    "x_valid": "bool", "t": "i64", "x0": "f32", "frame_kv": "f32", "text_kv": "f32",
 }
-_OUT_AXES = {"token_features": ("B", "L"), "semantics": ("B", "L"), "x0": ("B", "G")}
+_OUT_AXES = {"token_features": ("B", "L"), "semantics": ("B", "L"), "x0": ("B", "G"),
+             "frame_kv": ("B", "C"), "text_kv": ("B", "L")}
 
 
 def _check_signature(path: Path, graph: str) -> None:
@@ -303,12 +346,10 @@ def _session(path: Path):
     return ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
 
 
-def _valid_region(graph: str, ex: dict, b: int) -> tuple:
-    """Index of row b's real positions in the graph's output."""
-    lens = ex["lengths"]
-    if graph == "denoiser":
-        return (b, slice(0, int(lens["G"][b])))
-    return (b, slice(0, int(lens["L"][b])))
+def _valid_region(output: str, ex: dict, b: int) -> tuple:
+    """Index of row b's real positions in a graph output (by the output's name)."""
+    axis = _OUT_AXES[output][1]
+    return (b, slice(0, int(ex["lengths"][axis][b])))
 
 
 def _row_feeds(graph: str, ex: dict, b: int) -> dict:
@@ -325,29 +366,43 @@ def _row_feeds(graph: str, ex: dict, b: int) -> dict:
 
 
 def check_parity(model: PMGModel, enc: TextEncoder, paths: dict, tol: float = PARITY_TOL) -> dict:
-    """ORT vs PyTorch on padded batches (B = 4) and per row alone; raises on failure.
-    Returns {graph: {"max_abs": ..., "row_max_abs": ..., "batch": B}}."""
+    """ORT vs PyTorch on padded batches (B = 4) and per row alone, for every graph in
+    `paths`; with the stage graphs, also step(prepare(...)) vs the unsplit denoiser (both
+    ORT, within STAGE_TOL). Raises on failure. Returns {graph: {"max_abs": ...,
+    "row_max_abs": ..., "batch": B}} (the stage graphs' also "vs_denoiser")."""
     mods = _graph_modules(model, enc)
     ex = example_inputs(model, enc, seed=1, batch="check")
-    report = {}
-    for g in GRAPHS:
+    report, got_all = {}, {}
+    for g in paths:
         sess = _session(paths[g])
         feeds = ex[g]
-        ref = _torch_run(mods[g], feeds, INPUTS[g])
-        got = sess.run(None, feeds)[0]
-        if got.shape != ref.shape or not np.isfinite(got).all():
-            raise ExportCheckError(f"{g}.onnx: output shape {got.shape} (torch {ref.shape}) or non-finite values")
-        err = float(np.abs(got - ref).max())
-        row_err = 0.0
-        for b in range(ref.shape[0]):
-            solo = sess.run(None, _row_feeds(g, ex, b))[0]
-            reg = _valid_region(g, ex, b)
-            row_err = max(row_err, float(np.abs(solo[0] - got[reg]).max()))
-        report[g] = {"max_abs": err, "row_max_abs": row_err, "batch": int(ref.shape[0])}
+        refs = _torch_run(mods[g], feeds, INPUTS[g])
+        gots = got_all[g] = sess.run(None, feeds)
+        err = row_err = 0.0
+        for name, ref, got in zip(OUTPUTS[g], refs, gots):
+            if got.shape != ref.shape or not np.isfinite(got).all():
+                raise ExportCheckError(f"{g}.onnx: {name} shape {got.shape} (torch {ref.shape}) or non-finite values")
+            err = max(err, float(np.abs(got - ref).max()))
+        for b in range(refs[0].shape[0]):
+            solos = sess.run(None, _row_feeds(g, ex, b))
+            for name, solo, got in zip(OUTPUTS[g], solos, gots):
+                reg = _valid_region(name, ex, b)
+                row_err = max(row_err, float(np.abs(solo[0] - got[reg]).max()))
+        report[g] = {"max_abs": err, "row_max_abs": row_err, "batch": int(refs[0].shape[0])}
         if not err <= tol:
             raise ExportCheckError(f"{g}.onnx: ONNX Runtime differs from PyTorch by {err:.3g} max abs (> {tol})")
         if not row_err <= tol:
             raise ExportCheckError(f"{g}.onnx: a row of a padded batch differs from that row alone by {row_err:.3g}")
+    if all(g in paths for g in STAGE_GRAPHS):
+        frame_kv, text_kv = got_all["prepare"]
+        feeds = dict(ex["step"], frame_kv=frame_kv, text_kv=text_kv)
+        split = _session(paths["step"]).run(None, feeds)[0]
+        whole = got_all["denoiser"][0]
+        valid = ex["denoiser"]["x_valid"]
+        gap = float(np.abs(split - whole)[valid].max())
+        report["step"]["vs_denoiser"] = gap
+        if not gap <= STAGE_TOL:
+            raise ExportCheckError(f"step(prepare(...)) differs from denoiser.onnx by {gap:.3g} max abs (> {STAGE_TOL})")
     return report
 
 
@@ -376,7 +431,7 @@ def quantize_int8(paths: dict, out: Path, model: PMGModel, enc: TextEncoder) -> 
         b = _session(dst).run(None, ex[g])[0]
         sel = np.ones(a.shape[:2], bool)
         for r in range(a.shape[0]):
-            reg = _valid_region(g, ex, r)
+            reg = _valid_region(OUTPUTS[g][0], ex, r)
             sel[r] = False
             sel[reg] = True
         va, vb = a[sel].reshape(-1).astype(np.float64), b[sel].reshape(-1).astype(np.float64)
@@ -618,17 +673,18 @@ def export_bundle(
         paths = export_graphs(model, enc, tmp)
         parity = check_parity(model, enc, paths)
         for g, r in parity.items():
-            log(f"{g}: ORT vs torch max abs {r['max_abs']:.2e}, padded row vs alone {r['row_max_abs']:.2e}")
+            log(f"{g}: ORT vs torch max abs {r['max_abs']:.2e}, padded row vs alone {r['row_max_abs']:.2e}"
+                + (f", vs the unsplit denoiser {r['vs_denoiser']:.2e}" if "vs_denoiser" in r else ""))
         enc.save_tokenizer(tmp / "tokenizer.json")
-        graphs = {g: {"file": paths[g].name} for g in GRAPHS}
+        graphs = {g: {"file": p.name} for g, p in paths.items()}
         if int8:
-            q = quantize_int8(paths, tmp, model, enc)
+            q = quantize_int8({g: paths[g] for g in GRAPHS}, tmp, model, enc)
             for g, r in q.items():
                 graphs[g]["int8"] = r["file"]
                 graphs[g]["int8_check"] = {"max_abs": r["max_abs"], "cosine": r["cosine"],
                                            "per_channel": r["per_channel"]}
                 log(f"{g}: int8 vs fp32 max abs {r['max_abs']:.3g}, cosine {r['cosine']:.6f}")
-        for g in GRAPHS:
+        for g in paths:
             graphs[g]["parity"] = parity[g]
 
         entries = []

@@ -13,6 +13,11 @@ The FSD does not see the diffusion step (DESIGN section 3), so `semantics` runs 
 per stage; its memory is the embedded obtained frames alone. (The official code puts
 the timestep token in the FSD memory too; we do not.)
 
+`denoise` is itself two parts, exported also as the stage graphs: `prepare` (every TGB's
+keys and values of the obtained frames and the semantics, fixed within a stage) and
+`step` (one call per diffusion step from them), so an engine need not project the same
+frames again at every step.
+
 Where this follows the official code rather than the paper: the fusion weight comes
 from FC(LeakyReLU(FC(p + q))) (a sum, not a concatenation) and the fused value is
 halved, x = LN(x + (w p + (1 - w) q) / 2); the timestep token is prepended to both the
@@ -86,7 +91,8 @@ def timestep_features(t: torch.Tensor, dim: int) -> torch.Tensor:
 class Attention(nn.Module):
     """Multi-head attention with a key-valid mask [B, S] (true = attend). Every query row
     must have at least one valid key; the model guarantees it (time token, kind-3 slot,
-    >= 1 text token)."""
+    >= 1 text token). The memory's keys and values can be given precomputed (`kv`, from
+    `project_kv`): the denoiser's step graph reuses them across a stage's steps."""
 
     def __init__(self, d: int, heads: int, dropout: float):
         super().__init__()
@@ -95,14 +101,21 @@ class Attention(nn.Module):
         self.heads, self.dropout = heads, dropout
         self.q, self.k, self.v, self.o = (nn.Linear(d, d) for _ in range(4))
 
-    def forward(self, x: torch.Tensor, mem: torch.Tensor, mem_valid: torch.Tensor) -> torch.Tensor:
+    def project_kv(self, mem: torch.Tensor) -> torch.Tensor:
+        """[B, S, d] -> keys and values side by side [B, S, 2d]."""
+        return torch.cat([self.k(mem), self.v(mem)], dim=-1)
+
+    def forward(self, x: torch.Tensor, mem: torch.Tensor | None, mem_valid: torch.Tensor,
+                kv: torch.Tensor | None = None) -> torch.Tensor:
         B, Lq, d = x.shape
         h = self.heads
 
         def split(y):  # [B, S, d] -> [B, h, S, d/h]
             return y.reshape(B, y.shape[1], h, d // h).transpose(1, 2)
 
-        q, k, v = split(self.q(x)), split(self.k(mem)), split(self.v(mem))
+        if kv is None:
+            kv = self.project_kv(mem)
+        q, k, v = split(self.q(x)), split(kv[..., :d]), split(kv[..., d:])
         scores = q @ k.transpose(-1, -2) * (1.0 / math.sqrt(d // h))
         scores = scores.masked_fill(~mem_valid[:, None, None, :], float("-inf"))
         attn = torch.softmax(scores, dim=-1)
@@ -178,12 +191,14 @@ class TGBlock(nn.Module):
         self.ln1, self.ln2, self.ln3 = nn.LayerNorm(d), nn.LayerNorm(d), nn.LayerNorm(d)
         self.drop = nn.Dropout(c.dropout)
 
-    def forward(self, x, x_valid, g, g_valid, sem, text_valid):
+    def forward(self, x, x_valid, g_kv, g_valid, sem_kv, text_valid):
+        """g_kv, sem_kv: this block's keys and values of the obtained frames (time token
+        first) and of the semantics (`frame_attn.project_kv`, `text_attn.project_kv`)."""
         p = self.drop(self.self_attn(x, x, x_valid))  # among generating frames
-        q = self.drop(self.frame_attn(x, g, g_valid))  # to obtained frames
+        q = self.drop(self.frame_attn(x, None, g_valid, kv=g_kv))  # to obtained frames
         w = torch.sigmoid(self.fuse2(F.leaky_relu(self.fuse1(p + q))))  # [B, G+1, 1]
         x = self.ln1(x + (w * p + (1.0 - w) * q) / 2)  # the official code's /2
-        x = self.ln2(x + self.drop(self.text_attn(x, sem, text_valid)))
+        x = self.ln2(x + self.drop(self.text_attn(x, None, text_valid, kv=sem_kv)))
         return self.ln3(x + self.drop(self.ff(x)))
 
 
@@ -234,22 +249,41 @@ class PMGModel(nn.Module):
 
     def denoise(self, x, x_pos, x_valid, t, cond, cond_pos, cond_kind, semantics, text_valid):
         """Text-Frame Guided Blocks: noisy stage frames [B, G, D] at step t -> x0 [B, G, D]."""
-        B = x.shape[0]
+        frame_kv, text_kv = self.prepare(cond, cond_pos, cond_kind, semantics)
+        out = self.step(x, x_pos, x_valid, t, cond_kind, frame_kv, text_kv, text_valid)
+        if self.config.residual_lerp:
+            base = interpolate_cond(cond, cond_pos, cond_kind, x_pos) * self.given_dims.to(out.dtype)
+            out = torch.where(x_valid[:, :, None], out + base, out)
+        return out
+
+    # -- the denoiser split at the stage boundary (docs/contract.md section 4) -------
+    def prepare(self, cond, cond_pos, cond_kind, semantics):
+        """What the denoiser's steps of one stage share: every TGB's keys and values of the
+        embedded obtained frames [B, C, 2 N d] and of the semantics [B, L, 2 N d] (N = TGB
+        layers; block n's keys then values at [2 n d, 2 (n + 1) d))."""
+        gc, _ = self.embed_cond(cond, cond_pos, cond_kind)
+        frame_kv = torch.cat([blk.frame_attn.project_kv(gc) for blk in self.tgb], dim=-1)
+        text_kv = torch.cat([blk.text_attn.project_kv(semantics) for blk in self.tgb], dim=-1)
+        return frame_kv, text_kv
+
+    def step(self, x, x_pos, x_valid, t, cond_kind, frame_kv, text_kv, text_valid):
+        """One denoiser call from `prepare`'s keys and values: x0 [B, G, D] (without the
+        residual-over-interpolation base, which `denoise` adds)."""
+        B, d = x.shape[0], self.config.d_model
         row0 = self.pos_table[0]
         tau = self.time_token(t)
         x = torch.where(x_valid[:, :, None], x, torch.zeros_like(x))
         hx = torch.cat([tau + row0, self.x_proj(x) + self.pos_table[x_pos + 1]], dim=1)
         hx = self.x_norm(hx)
-        gc, gc_valid = self.embed_cond(cond, cond_pos, cond_kind)
-        g = torch.cat([self.cond_norm(tau + row0), gc], dim=1)
+        tau_g = self.cond_norm(tau + row0)  # the time token leads the obtained frames too
         ones = torch.ones(B, 1, dtype=torch.bool, device=x.device)
         hx_valid = torch.cat([ones, x_valid], dim=1)
-        g_valid = torch.cat([ones, gc_valid], dim=1)
-        for blk in self.tgb:
-            hx = blk(hx, hx_valid, g, g_valid, semantics, text_valid)
+        g_valid = torch.cat([ones, cond_kind != 0], dim=1)
+        for n, blk in enumerate(self.tgb):
+            lo, hi = 2 * n * d, 2 * (n + 1) * d
+            g_kv = torch.cat([blk.frame_attn.project_kv(tau_g), frame_kv[..., lo:hi]], dim=1)
+            hx = blk(hx, hx_valid, g_kv, g_valid, text_kv[..., lo:hi], text_valid)
         out = self.out_proj(hx[:, 1:])
-        if self.config.residual_lerp:
-            out = out + interpolate_cond(cond, cond_pos, cond_kind, x_pos) * self.given_dims.to(out.dtype)
         return torch.where(x_valid[:, :, None], out, torch.zeros_like(out))
 
     def forward(self, x, x_pos, x_valid, t, cond, cond_pos, cond_kind, text, text_valid):

@@ -33,6 +33,7 @@ def test_committed_tiny_bundle_loads():
     assert b.contact_height.shape == (4,)
     for g in GRAPHS:
         assert b.graph_path(g).is_file() and b.graph_path(g, int8=True).is_file()
+    assert b.has_stage_graphs and all(b.graph_path(g).is_file() for g in ("prepare", "step"))
     assert b.paths["tokenizer"].name == "tokenizer.json"
     assert set(b.manifest["files"]) == set(bundle_files(TINY))
     assert (TINY / "golden" / "cases.json").is_file()
@@ -92,6 +93,7 @@ def test_missing_manifest_and_bad_json(copy, tmp_path):
         (lambda m: m["sampler"].__setitem__("solver_order", 3), "sampler.solver_order", "only setting"),
         (lambda m: m["diffusion"].__setitem__("prediction_type", "epsilon"), "diffusion.prediction_type", "sample"),
         (lambda m: m["graphs"].pop("fsd"), "graphs.fsd", "missing"),
+        (lambda m: m["graphs"].pop("step"), "graphs", "pair"),
         (lambda m: m["keyframe"].__setitem__("contact_height", [0.1]), "keyframe.contact_height", "4"),
     ],
 )

@@ -9,9 +9,9 @@ import numpy as np
 import onnx
 import pytest
 
-from pmg.bundle import GRAPHS, bundle_files, load_bundle
-from pmg.export import INPUTS, OUTPUTS, ExportCheckError, check_parity, main
-from pmg.model import load_checkpoint
+from pmg.bundle import GRAPHS, STAGE_GRAPHS, bundle_files, load_bundle
+from pmg.export import INPUTS, OUTPUTS, STAGE_TOL, ExportCheckError, check_parity, export_graphs, main
+from pmg.model import ModelConfig, PMGModel, load_checkpoint
 from pmg.text import load_text_encoder
 from pmg.tiny_bundle import build_checkpoint, build_tiny_bundle
 
@@ -102,11 +102,13 @@ WANT = {
     "cond_pos": (7, ["B", "C"]), "cond_kind": (7, ["B", "C"]), "semantics": (1, ["B", "L", 32]),
     "x": (1, ["B", "G", 267]), "x_pos": (7, ["B", "G"]), "x_valid": (9, ["B", "G"]), "t": (7, ["B"]),
     "x0": (1, ["B", "G", 267]),
+    # tiny model: d 32, 1 TGB layer -> keys and values 2 * 1 * 32 wide
+    "frame_kv": (1, ["B", "C", 64]), "text_kv": (1, ["B", "L", 64]),
 }
 
 
-@pytest.mark.parametrize("graph", GRAPHS)
-@pytest.mark.parametrize("int8", [False, True])
+@pytest.mark.parametrize("graph, int8", [(g, i) for g in GRAPHS for i in (False, True)]
+                         + [(g, False) for g in STAGE_GRAPHS])
 def test_graph_signatures(fresh, graph, int8):
     b = load_bundle(fresh)
     m = onnx.load(str(b.graph_path(graph, int8=int8)))
@@ -142,6 +144,35 @@ def test_parity_on_padded_batches(fresh, modules):
         assert rep[g]["batch"] >= 3 and rep[g]["max_abs"] <= 1e-4 and rep[g]["row_max_abs"] <= 1e-4
     with pytest.raises(ExportCheckError, match="differs from PyTorch"):
         check_parity(model, enc, {g: b.graph_path(g) for g in GRAPHS}, tol=-1.0)
+
+
+def test_stage_graphs_reproduce_the_denoiser(fresh, modules):
+    """step(prepare(...)) against the unsplit denoiser, both in ONNX Runtime, on padded
+    batches; and each against PyTorch."""
+    _, model, enc = modules
+    b = load_bundle(fresh)
+    assert b.has_stage_graphs
+    rep = check_parity(model, enc, {g: b.graph_path(g) for g in GRAPHS + STAGE_GRAPHS})
+    assert rep["step"]["vs_denoiser"] <= STAGE_TOL
+    for g in STAGE_GRAPHS:
+        assert rep[g]["max_abs"] <= 1e-4 and rep[g]["row_max_abs"] <= 1e-4
+        assert b.manifest["graphs"][g]["parity"]["max_abs"] <= 1e-4
+    assert b.manifest["graphs"]["step"]["parity"]["vs_denoiser"] <= STAGE_TOL
+    # the split is the unsplit graph's computation: the two disagree when the weights do
+    other = {g: b.graph_path(g) for g in GRAPHS + STAGE_GRAPHS}
+    other["step"] = TINY / "denoiser.onnx"  # wrong graph: its inputs differ
+    with pytest.raises(Exception):
+        check_parity(model, enc, other)
+
+
+def test_residual_models_export_unsplit(tmp_path, modules):
+    """The residual-over-interpolation base reads cond at the targets' positions, which
+    the stage graphs do not carry: such a model exports the three graphs only."""
+    _, _, enc = modules
+    model = PMGModel(ModelConfig(d_model=32, fsd_layers=1, tgb_layers=1, heads=2, ffn=64, text_dim=enc.dim,
+                                 residual_lerp=True)).eval()
+    paths = export_graphs(model, enc, tmp_path)
+    assert sorted(paths) == sorted(GRAPHS)
 
 
 def _npy(path: Path):

@@ -1,6 +1,13 @@
-//! The ONNX Runtime side: the three graph sessions of a bundle and padded batch calls
-//! with the contract's names and dtypes (the graphs' signatures and the process-wide
+//! The ONNX Runtime side: the graph sessions of a bundle and padded batch calls with
+//! the contract's names and dtypes (the graphs' signatures and the process-wide
 //! environment are [`crate::graph`]'s).
+//!
+//! When the bundle has the stage graphs, the denoiser runs split (docs/contract.md
+//! section 4): `prepare` once per stage, right after the FSD on the same rows, gives
+//! every TGB's keys and values of the obtained frames and the semantics; each step then
+//! calls `step` with them instead of projecting them again. The unsplit `denoiser` is
+//! used when there are none, with `--no-stage-cache`, and for int8 (the stage graphs
+//! have no int8 variant).
 //!
 //! `Session::run` takes `&mut self`, so a [`Backend`] is owned by one thread (the
 //! engine's) and never locked. Inputs are passed as borrowed views of the batch
@@ -131,6 +138,8 @@ pub struct BackendConfig {
     pub int8: bool,
     /// Where the graphs run.
     pub device: Device,
+    /// Run the unsplit denoiser even when the bundle has the stage graphs.
+    pub no_stage_cache: bool,
 }
 
 /// The FSD inputs of one call, `[b, l, ...]` row-major, padding zero/false.
@@ -160,13 +169,26 @@ impl FsdBatch {
     }
 }
 
-/// The denoiser inputs of one call, `[b, ...]` row-major, padding zero/false.
-#[derive(Debug, Default, Clone)]
+/// What a stage's denoiser calls share, per row: the FSD's semantics (unsplit
+/// denoiser), or `prepare`'s keys and values (stage graphs).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StageMemory {
+    /// `semantics [l, d_model]` (and the cond slots) go to `denoiser`.
+    Semantics { d_model: usize },
+    /// `frame_kv [c, width]` and `text_kv [l, width]` go to `step`.
+    KeysValues { width: usize },
+}
+
+/// The denoiser inputs of one call, `[b, ...]` row-major, padding zero/false. With
+/// [`StageMemory::KeysValues`], `cond`, `cond_pos` and `semantics` stay empty and
+/// `frame_kv`, `text_kv` are filled instead.
+#[derive(Debug, Clone)]
 pub struct DenoiseBatch {
     pub b: usize,
     pub g: usize,
     pub c: usize,
     pub l: usize,
+    pub memory: StageMemory,
     pub x: Vec<f32>,
     pub x_pos: Vec<i64>,
     pub x_valid: Vec<bool>,
@@ -175,24 +197,57 @@ pub struct DenoiseBatch {
     pub cond_pos: Vec<i64>,
     pub cond_kind: Vec<i64>,
     pub semantics: Vec<f32>,
+    pub frame_kv: Vec<f32>,
+    pub text_kv: Vec<f32>,
     pub text_valid: Vec<bool>,
 }
 
+impl Default for DenoiseBatch {
+    fn default() -> DenoiseBatch {
+        DenoiseBatch {
+            b: 0,
+            g: 0,
+            c: 0,
+            l: 0,
+            memory: StageMemory::Semantics { d_model: 0 },
+            x: Vec::new(),
+            x_pos: Vec::new(),
+            x_valid: Vec::new(),
+            t: Vec::new(),
+            cond: Vec::new(),
+            cond_pos: Vec::new(),
+            cond_kind: Vec::new(),
+            semantics: Vec::new(),
+            frame_kv: Vec::new(),
+            text_kv: Vec::new(),
+            text_valid: Vec::new(),
+        }
+    }
+}
+
 impl DenoiseBatch {
-    pub fn reset(&mut self, b: usize, g: usize, c: usize, l: usize, d_model: usize) {
+    pub fn reset(&mut self, b: usize, g: usize, c: usize, l: usize, memory: StageMemory) {
         self.b = b;
         self.g = g;
         self.c = c;
         self.l = l;
+        self.memory = memory;
         refill(&mut self.x, b * g * FEATURE_DIM, 0.0);
         refill(&mut self.x_pos, b * g, 0);
         refill(&mut self.x_valid, b * g, false);
         refill(&mut self.t, b, 0);
-        refill(&mut self.cond, b * c * FEATURE_DIM, 0.0);
-        refill(&mut self.cond_pos, b * c, 0);
         refill(&mut self.cond_kind, b * c, 0);
-        refill(&mut self.semantics, b * l * d_model, 0.0);
         refill(&mut self.text_valid, b * l, false);
+        let (sem, kv) = match memory {
+            StageMemory::Semantics { d_model } => (d_model, 0),
+            StageMemory::KeysValues { width } => (0, width),
+        };
+        let full = if sem > 0 { 1 } else { 0 };
+        refill(&mut self.cond, full * b * c * FEATURE_DIM, 0.0);
+        refill(&mut self.cond_pos, full * b * c, 0);
+        refill(&mut self.semantics, b * l * sem, 0.0);
+        refill(&mut self.frame_kv, b * c * kv, 0.0);
+        refill(&mut self.text_kv, b * l * kv, 0.0);
     }
 }
 
@@ -201,11 +256,27 @@ fn refill<T: Clone>(v: &mut Vec<T>, n: usize, x: T) {
     v.resize(n, x);
 }
 
-/// The three sessions.
+/// Whether a backend on `bundle` runs the denoiser split: the bundle has the stage
+/// graphs, `--no-stage-cache` is off, and int8 does not pick the unsplit denoiser's
+/// int8 variant (the stage graphs have none).
+pub fn uses_stage_graphs(bundle: &Bundle, int8: bool, no_stage_cache: bool) -> bool {
+    let denoiser8 = int8 && bundle.manifest.graphs.denoiser.int8.is_some();
+    bundle.manifest.graphs.has_stage() && !no_stage_cache && !denoiser8
+}
+
+/// The split denoiser's two sessions.
+struct StageSessions {
+    prepare: Session,
+    step: Session,
+}
+
+/// The sessions.
 pub struct Backend {
     text_encoder: Session,
     fsd: Session,
-    denoiser: Session,
+    /// The unsplit denoiser; `None` when the stage graphs are used instead.
+    denoiser: Option<Session>,
+    stage: Option<StageSessions>,
     dims: GraphDims,
     pad_id: i64,
     /// Which graphs run their int8 variant.
@@ -219,6 +290,7 @@ impl std::fmt::Debug for Backend {
             .field("dims", &self.dims)
             .field("int8", &self.int8)
             .field("device", &self.device)
+            .field("stage_graphs", &self.stage.is_some())
             .finish()
     }
 }
@@ -272,9 +344,21 @@ impl Backend {
         )?;
         let dims = bundle.graph_dims();
         let mut int8 = Vec::new();
-        let mut sessions = Vec::with_capacity(3);
-        for g in Graph::ALL {
-            let use8 = cfg.int8 && bundle.manifest.graphs.get(g).int8.is_some();
+        let split = uses_stage_graphs(bundle, cfg.int8, cfg.no_stage_cache);
+        let mut graphs = vec![Graph::TextEncoder, Graph::Fsd];
+        graphs.extend(if split {
+            &Graph::STAGE[..]
+        } else {
+            &[Graph::Denoiser][..]
+        });
+        let mut sessions = Vec::with_capacity(graphs.len());
+        for &g in &graphs {
+            let use8 = cfg.int8
+                && bundle
+                    .manifest
+                    .graphs
+                    .get(g)
+                    .is_some_and(|e| e.int8.is_some());
             if use8 {
                 int8.push(g);
             }
@@ -301,18 +385,39 @@ impl Backend {
         if cfg.int8 && int8.is_empty() {
             return Err(BackendError::NoInt8 { graph: "any" });
         }
-        let denoiser = sessions.pop().expect("3 sessions");
-        let fsd = sessions.pop().expect("3 sessions");
-        let text_encoder = sessions.pop().expect("3 sessions");
+        let mut sessions = sessions.into_iter();
+        let text_encoder = sessions.next().expect("text encoder session");
+        let fsd = sessions.next().expect("fsd session");
+        let (denoiser, stage) = if split {
+            let prepare = sessions.next().expect("prepare session");
+            let step = sessions.next().expect("step session");
+            (None, Some(StageSessions { prepare, step }))
+        } else {
+            (Some(sessions.next().expect("denoiser session")), None)
+        };
         Ok(Backend {
             text_encoder,
             fsd,
             denoiser,
+            stage,
             dims,
             pad_id: bundle.manifest.text_encoder.pad_id,
             int8,
             device: cfg.device,
         })
+    }
+
+    /// What a stage's denoiser calls take per row (see [`StageMemory`]).
+    pub fn stage_memory(&self) -> StageMemory {
+        if self.stage.is_some() {
+            StageMemory::KeysValues {
+                width: self.dims.stage_kv(),
+            }
+        } else {
+            StageMemory::Semantics {
+                d_model: self.dims.d_model,
+            }
+        }
     }
 
     pub fn dims(&self) -> GraphDims {
@@ -374,32 +479,94 @@ impl Backend {
         Ok(())
     }
 
-    /// The denoiser on a filled batch; `out` receives x0 `[b, g, 267]`.
+    /// `prepare` on the cond slots of an FSD batch and that call's semantics
+    /// `[b, l, d_model]`; `frame_kv` receives `[b, c, width]`, `text_kv` `[b, l, width]`.
+    /// Needs the stage graphs ([`StageMemory::KeysValues`]).
+    pub fn prepare(
+        &mut self,
+        batch: &FsdBatch,
+        semantics: &[f32],
+        frame_kv: &mut Vec<f32>,
+        text_kv: &mut Vec<f32>,
+    ) -> Result<(), BackendError> {
+        let (b, l, c) = (batch.b, batch.l, batch.c);
+        let (d, w) = (self.dims.d_model, self.dims.stage_kv());
+        let stage = self.stage.as_mut().ok_or_else(|| BackendError::Graph {
+            graph: "prepare",
+            message: "this backend runs the unsplit denoiser".into(),
+        })?;
+        let outputs = stage
+            .prepare
+            .run(ort::inputs![
+                "cond" => TensorRef::from_array_view(([b, c, FEATURE_DIM], &batch.cond[..])).map_err(ort_err)?,
+                "cond_pos" => TensorRef::from_array_view(([b, c], &batch.cond_pos[..])).map_err(ort_err)?,
+                "cond_kind" => TensorRef::from_array_view(([b, c], &batch.cond_kind[..])).map_err(ort_err)?,
+                "semantics" => TensorRef::from_array_view(([b, l, d], semantics)).map_err(ort_err)?,
+            ])
+            .map_err(|e| BackendError::Graph {
+                graph: "prepare",
+                message: e.to_string(),
+            })?;
+        let fk = extract(&outputs["frame_kv"], "prepare", &[b, c, w])?;
+        frame_kv.clear();
+        frame_kv.extend_from_slice(fk);
+        let tk = extract(&outputs["text_kv"], "prepare", &[b, l, w])?;
+        text_kv.clear();
+        text_kv.extend_from_slice(tk);
+        Ok(())
+    }
+
+    /// One denoiser call on a filled batch (unsplit `denoiser` or `step`, as the
+    /// batch's memory says); `out` receives x0 `[b, g, 267]`.
     pub fn denoise(
         &mut self,
         batch: &DenoiseBatch,
         out: &mut Vec<f32>,
     ) -> Result<(), BackendError> {
         let (b, g, c, l) = (batch.b, batch.g, batch.c, batch.l);
-        let d = self.dims.d_model;
-        let outputs = self
-            .denoiser
-            .run(ort::inputs![
-                "x" => TensorRef::from_array_view(([b, g, FEATURE_DIM], &batch.x[..])).map_err(ort_err)?,
-                "x_pos" => TensorRef::from_array_view(([b, g], &batch.x_pos[..])).map_err(ort_err)?,
-                "x_valid" => TensorRef::from_array_view(([b, g], &batch.x_valid[..])).map_err(ort_err)?,
-                "t" => TensorRef::from_array_view(([b], &batch.t[..])).map_err(ort_err)?,
-                "cond" => TensorRef::from_array_view(([b, c, FEATURE_DIM], &batch.cond[..])).map_err(ort_err)?,
-                "cond_pos" => TensorRef::from_array_view(([b, c], &batch.cond_pos[..])).map_err(ort_err)?,
-                "cond_kind" => TensorRef::from_array_view(([b, c], &batch.cond_kind[..])).map_err(ort_err)?,
-                "semantics" => TensorRef::from_array_view(([b, l, d], &batch.semantics[..])).map_err(ort_err)?,
-                "text_valid" => TensorRef::from_array_view(([b, l], &batch.text_valid[..])).map_err(ort_err)?,
-            ])
-            .map_err(|e| BackendError::Graph {
-                graph: "denoiser",
-                message: e.to_string(),
-            })?;
-        let x0 = extract(&outputs["x0"], "denoiser", &[b, g, FEATURE_DIM])?;
+        let wrong = |graph: &'static str| BackendError::Graph {
+            graph,
+            message: format!(
+                "the batch carries {:?}, which this backend does not run",
+                batch.memory
+            ),
+        };
+        let (graph, outputs) = match batch.memory {
+            StageMemory::Semantics { d_model: d } => {
+                let session = self.denoiser.as_mut().ok_or_else(|| wrong("denoiser"))?;
+                let outputs = session.run(ort::inputs![
+                    "x" => TensorRef::from_array_view(([b, g, FEATURE_DIM], &batch.x[..])).map_err(ort_err)?,
+                    "x_pos" => TensorRef::from_array_view(([b, g], &batch.x_pos[..])).map_err(ort_err)?,
+                    "x_valid" => TensorRef::from_array_view(([b, g], &batch.x_valid[..])).map_err(ort_err)?,
+                    "t" => TensorRef::from_array_view(([b], &batch.t[..])).map_err(ort_err)?,
+                    "cond" => TensorRef::from_array_view(([b, c, FEATURE_DIM], &batch.cond[..])).map_err(ort_err)?,
+                    "cond_pos" => TensorRef::from_array_view(([b, c], &batch.cond_pos[..])).map_err(ort_err)?,
+                    "cond_kind" => TensorRef::from_array_view(([b, c], &batch.cond_kind[..])).map_err(ort_err)?,
+                    "semantics" => TensorRef::from_array_view(([b, l, d], &batch.semantics[..])).map_err(ort_err)?,
+                    "text_valid" => TensorRef::from_array_view(([b, l], &batch.text_valid[..])).map_err(ort_err)?,
+                ]);
+                ("denoiser", outputs)
+            }
+            StageMemory::KeysValues { width: w } => {
+                let stage = self.stage.as_mut().ok_or_else(|| wrong("step"))?;
+                let outputs = stage.step.run(ort::inputs![
+                    "x" => TensorRef::from_array_view(([b, g, FEATURE_DIM], &batch.x[..])).map_err(ort_err)?,
+                    "x_pos" => TensorRef::from_array_view(([b, g], &batch.x_pos[..])).map_err(ort_err)?,
+                    "x_valid" => TensorRef::from_array_view(([b, g], &batch.x_valid[..])).map_err(ort_err)?,
+                    "t" => TensorRef::from_array_view(([b], &batch.t[..])).map_err(ort_err)?,
+                    "cond_kind" => TensorRef::from_array_view(([b, c], &batch.cond_kind[..])).map_err(ort_err)?,
+                    "frame_kv" => TensorRef::from_array_view(([b, c, w], &batch.frame_kv[..])).map_err(ort_err)?,
+                    "text_kv" => TensorRef::from_array_view(([b, l, w], &batch.text_kv[..])).map_err(ort_err)?,
+                    "text_valid" => TensorRef::from_array_view(([b, l], &batch.text_valid[..])).map_err(ort_err)?,
+                ]);
+                ("step", outputs)
+            }
+        };
+        let outputs = outputs.map_err(|e| BackendError::Graph {
+            graph,
+            message: e.to_string(),
+        })?;
+        let x0 = extract(&outputs["x0"], graph, &[b, g, FEATURE_DIM])?;
         out.clear();
         out.extend_from_slice(x0);
         Ok(())

@@ -142,15 +142,36 @@ pub struct Graphs {
     pub text_encoder: GraphEntry,
     pub fsd: GraphEntry,
     pub denoiser: GraphEntry,
+    /// The denoiser split at the stage boundary: both or neither.
+    #[serde(default)]
+    pub prepare: Option<GraphEntry>,
+    #[serde(default)]
+    pub step: Option<GraphEntry>,
 }
 
 impl Graphs {
-    pub fn get(&self, g: Graph) -> &GraphEntry {
+    /// A graph's entry; `None` for a stage graph the bundle does not have.
+    pub fn get(&self, g: Graph) -> Option<&GraphEntry> {
         match g {
-            Graph::TextEncoder => &self.text_encoder,
-            Graph::Fsd => &self.fsd,
-            Graph::Denoiser => &self.denoiser,
+            Graph::TextEncoder => Some(&self.text_encoder),
+            Graph::Fsd => Some(&self.fsd),
+            Graph::Denoiser => Some(&self.denoiser),
+            Graph::Prepare => self.prepare.as_ref(),
+            Graph::Step => self.step.as_ref(),
         }
+    }
+
+    /// The graphs this bundle has, with their entries.
+    pub fn present(&self) -> impl Iterator<Item = (Graph, &GraphEntry)> {
+        Graph::ALL
+            .into_iter()
+            .chain(Graph::STAGE)
+            .filter_map(|g| self.get(g).map(|e| (g, e)))
+    }
+
+    /// Whether the bundle has the stage graphs (`prepare` and `step`).
+    pub fn has_stage(&self) -> bool {
+        self.prepare.is_some() && self.step.is_some()
     }
 }
 
@@ -554,8 +575,18 @@ fn check_values(m: &Manifest) -> Result<(), BundleError> {
         ));
     }
 
-    for g in Graph::ALL {
-        let e = m.graphs.get(g);
+    if m.graphs.prepare.is_some() != m.graphs.step.is_some() {
+        let (has, lacks) = if m.graphs.prepare.is_some() {
+            ("prepare", "step")
+        } else {
+            ("step", "prepare")
+        };
+        return Err(BundleError::key(
+            "graphs",
+            format!("has {has:?} without {lacks:?}: the stage graphs come as a pair"),
+        ));
+    }
+    for (g, e) in m.graphs.present() {
         safe_rel(&e.file, &format!("graphs.{}.file", g.name()))?;
         if let Some(i8) = &e.int8 {
             safe_rel(i8, &format!("graphs.{}.int8", g.name()))?;
@@ -611,8 +642,7 @@ impl Bundle {
             manifest.text_encoder.tokenizer.clone(),
             "text_encoder.tokenizer".into(),
         )];
-        for g in Graph::ALL {
-            let e = manifest.graphs.get(g);
+        for (g, e) in manifest.graphs.present() {
             needed.push((e.file.clone(), format!("graphs.{}.file", g.name())));
             if let Some(i8) = &e.int8 {
                 needed.push((i8.clone(), format!("graphs.{}.int8", g.name())));
@@ -683,8 +713,7 @@ impl Bundle {
             let env = graph::ort_environment(opts.ort_dylib.as_deref())
                 .map_err(|e| BundleError::new("onnxruntime", e.to_string()))?;
             let dims = bundle.graph_dims();
-            for g in Graph::ALL {
-                let e = bundle.manifest.graphs.get(g);
+            for (g, e) in bundle.manifest.graphs.present() {
                 for rel in std::iter::once(&e.file).chain(e.int8.iter()) {
                     graph::check_graph_file(env, g, &bundle.dir.join(rel), &dims)
                         .map_err(|problem| BundleError::new(rel.as_str(), problem))?;
@@ -703,12 +732,13 @@ impl Bundle {
         graph::GraphDims {
             text_dim: self.manifest.text_encoder.dim,
             d_model: self.manifest.model.d_model,
+            tgb_layers: self.manifest.model.tgb_layers,
         }
     }
 
     /// Path of a graph file (`int8`: its int8 variant, when the manifest lists one).
     pub fn graph_path(&self, g: Graph, int8: bool) -> Option<PathBuf> {
-        let e = self.manifest.graphs.get(g);
+        let e = self.manifest.graphs.get(g)?;
         if int8 {
             e.int8.as_ref().map(|f| self.dir.join(f))
         } else {

@@ -7,7 +7,7 @@ use crate::api::error::ApiError;
 use crate::api::types::{sample_file, GenerateResponse};
 use crate::api::validate::{self, Limits};
 use crate::api::{ApiConfig, Server, DEFAULT_BODY_LIMIT};
-use crate::backend::Device;
+use crate::backend::{uses_stage_graphs, Device};
 use crate::bundle::{Bundle, LoadOptions};
 use crate::engine::{self, Engine, EngineConfig, EngineHandle};
 use clap::{Args, Parser, Subcommand, ValueEnum};
@@ -63,6 +63,11 @@ pub struct ModelArgs {
     /// Run the int8 variants of the graphs that have one.
     #[arg(long, env = "PMG_INT8")]
     pub int8: bool,
+    /// Run the unsplit denoiser even when the bundle has the stage graphs (prepare
+    /// and step: what a stage's steps share computed once per stage). Same motion;
+    /// for measuring what the split saves.
+    #[arg(long, env = "PMG_NO_STAGE_CACHE")]
+    pub no_stage_cache: bool,
     /// Where the graphs run: cpu, cuda (GPU 0) or cuda:N. cuda needs the ONNX
     /// Runtime library of the onnxruntime-gpu wheel; when the CUDA execution
     /// provider cannot be used, start-up fails (there is no fallback to the CPU).
@@ -257,6 +262,7 @@ fn engine_config(
         workers,
         intra_threads: model.threads,
         int8: model.int8,
+        no_stage_cache: model.no_stage_cache,
         max_batch,
         device: model.device,
         ..EngineConfig::default()
@@ -348,6 +354,7 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
         queue_capacity: args.queue_capacity,
         engine_workers: workers,
         intra_op_threads: threads,
+        stage_graphs: uses_stage_graphs(&bundle, args.model.int8, args.model.no_stage_cache),
         api_key,
         cors_origins: args.cors_origins.clone(),
         studio: !args.no_studio,

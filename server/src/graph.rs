@@ -1,4 +1,5 @@
-//! The bundle's three graphs as ONNX Runtime sees them: the process-wide ONNX Runtime
+//! The bundle's graphs as ONNX Runtime sees them (the three every bundle has, and the
+//! optional pair that splits the denoiser at the stage boundary): the process-wide ONNX Runtime
 //! environment, each graph's inputs and outputs as the contract names them
 //! (docs/contract.md section 4), and the check of a graph file's signature.
 //!
@@ -82,12 +83,17 @@ pub fn ort_environment(dylib: Option<&Path>) -> Result<&'static Environment, Run
     Ok(ENV.get_or_init(|| env))
 }
 
-/// The bundle's three graphs.
+/// The bundle's graphs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub enum Graph {
     TextEncoder,
     Fsd,
     Denoiser,
+    /// Once per stage: every TGB's keys and values of the obtained frames and of the
+    /// semantics (optional, with `Step`).
+    Prepare,
+    /// The denoiser call of one step, from `Prepare`'s keys and values.
+    Step,
 }
 
 /// Element types the graphs use.
@@ -115,6 +121,8 @@ pub enum LastDim {
     Features,
     TextDim,
     DModel,
+    /// `2 * tgb_layers * d_model`: keys then values of every TGB.
+    StageKv,
 }
 
 /// One input or output of a graph: name, element type, rank, last dim.
@@ -125,16 +133,29 @@ pub type TensorSpec = (&'static str, Elem, usize, LastDim);
 pub struct GraphDims {
     pub text_dim: usize,
     pub d_model: usize,
+    pub tgb_layers: usize,
+}
+
+impl GraphDims {
+    /// Width of a `frame_kv` / `text_kv` row.
+    pub fn stage_kv(&self) -> usize {
+        2 * self.tgb_layers * self.d_model
+    }
 }
 
 impl Graph {
+    /// The graphs every bundle has.
     pub const ALL: [Graph; 3] = [Graph::TextEncoder, Graph::Fsd, Graph::Denoiser];
+    /// The optional pair (both or neither).
+    pub const STAGE: [Graph; 2] = [Graph::Prepare, Graph::Step];
 
     pub fn name(self) -> &'static str {
         match self {
             Graph::TextEncoder => "text_encoder",
             Graph::Fsd => "fsd",
             Graph::Denoiser => "denoiser",
+            Graph::Prepare => "prepare",
+            Graph::Step => "step",
         }
     }
 
@@ -162,6 +183,22 @@ impl Graph {
                 ("semantics", F32, 3, DModel),
                 ("text_valid", Bool, 2, Any),
             ],
+            Graph::Prepare => &[
+                ("cond", F32, 3, Features),
+                ("cond_pos", I64, 2, Any),
+                ("cond_kind", I64, 2, Any),
+                ("semantics", F32, 3, DModel),
+            ],
+            Graph::Step => &[
+                ("x", F32, 3, Features),
+                ("x_pos", I64, 2, Any),
+                ("x_valid", Bool, 2, Any),
+                ("t", I64, 1, Any),
+                ("cond_kind", I64, 2, Any),
+                ("frame_kv", F32, 3, StageKv),
+                ("text_kv", F32, 3, StageKv),
+                ("text_valid", Bool, 2, Any),
+            ],
         }
     }
 
@@ -171,7 +208,8 @@ impl Graph {
         match self {
             Graph::TextEncoder => &[("token_features", F32, 3, TextDim)],
             Graph::Fsd => &[("semantics", F32, 3, DModel)],
-            Graph::Denoiser => &[("x0", F32, 3, Features)],
+            Graph::Denoiser | Graph::Step => &[("x0", F32, 3, Features)],
+            Graph::Prepare => &[("frame_kv", F32, 3, StageKv), ("text_kv", F32, 3, StageKv)],
         }
     }
 }
@@ -216,6 +254,7 @@ fn check_outlets(
                     LastDim::Features => Some(FEATURE_DIM),
                     LastDim::TextDim => Some(dims.text_dim),
                     LastDim::DModel => Some(dims.d_model),
+                    LastDim::StageKv => Some(dims.stage_kv()),
                 };
                 if let (Some(w), Some(&d)) = (want_last, shape.last()) {
                     if d >= 0 && d as usize != w {

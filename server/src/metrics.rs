@@ -79,7 +79,8 @@ impl Metrics {
         let fsd_seconds = Histogram::with_opts(
             HistogramOpts::new(
                 "pmg_fsd_duration_seconds",
-                "FSD (frame-aware semantics decoder) call duration, one per stage start (one batch)",
+                "FSD (frame-aware semantics decoder) call duration, one per stage start (one batch), \
+                 with the stage graphs' prepare call",
             )
             .buckets(seconds_buckets()),
         )

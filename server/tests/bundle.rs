@@ -99,6 +99,10 @@ fn the_tiny_bundle_loads() {
     assert_eq!(b.manifest.normalization.mean.len(), 267);
     assert_eq!(b.normalizer.std.len(), 267);
     assert!(b.manifest.graphs.denoiser.int8.is_some());
+    assert!(
+        b.manifest.graphs.has_stage(),
+        "the tiny bundle has prepare and step"
+    );
     let ids = b.tokenize("a person walks forward").unwrap();
     assert!(ids.len() >= 3);
     assert!(
@@ -234,10 +238,39 @@ fn graph_problems_name_the_graph_file() {
     let e = with_file("sig8", "fsd.int8.onnx", &te, true);
     assert_eq!(e.file, "fsd.int8.onnx");
 
+    // the stage graphs are checked against their own signatures
+    let e = with_file("sigstep", "step.onnx", &fsd, true);
+    assert_eq!(e.file, "step.onnx");
+    assert!(e.problem.contains("input"), "{e}");
+
     // not an ONNX file
     let e = with_file("garbage", "fsd.onnx", b"not a model", true);
     assert_eq!(e.file, "fsd.onnx");
     assert!(e.problem.contains("cannot load"), "{e}");
+}
+
+#[test]
+fn stage_graphs_come_as_a_pair_or_not_at_all() {
+    let e = with_manifest("halfstage", |m| {
+        m["graphs"].as_object_mut().unwrap().remove("step");
+    });
+    assert_eq!(e.file, "manifest.json:graphs");
+    assert!(e.problem.contains("pair"), "{e}");
+
+    // neither is a bundle like any other (the engine runs the unsplit denoiser)
+    let s = scratch("nostage");
+    let mut m = manifest(&s.0);
+    for g in ["prepare", "step"] {
+        m["graphs"].as_object_mut().unwrap().remove(g);
+        m["files"]
+            .as_object_mut()
+            .unwrap()
+            .remove(&format!("{g}.onnx"));
+        std::fs::remove_file(s.0.join(format!("{g}.onnx"))).unwrap();
+    }
+    write_manifest(&s.0, &m);
+    let b = Bundle::load_with(&s.0, &opts()).expect("a bundle without stage graphs loads");
+    assert!(!b.manifest.graphs.has_stage());
 }
 
 #[test]

@@ -15,7 +15,7 @@ use std::sync::Arc;
 
 use ndarray::{Array2, ArrayD};
 use ndarray_npy::read_npy;
-use pmg_server::backend::{Backend, BackendConfig};
+use pmg_server::backend::{Backend, BackendConfig, StageMemory};
 use pmg_server::bundle::{Bundle, LoadOptions};
 use pmg_server::engine::{self, Engine, EngineConfig, NoiseSource, SubmitError};
 use pmg_server::motion;
@@ -732,6 +732,47 @@ fn edge_requests() {
     let mut wrong_noise = request(&bundle, c);
     wrong_noise.stages = 1;
     assert!(engine::run_single(&mut backend, &bundle, &wrong_noise, given_noise(c)).is_err());
+}
+
+#[test]
+fn stage_graphs_give_the_unsplit_denoisers_motion() {
+    let (bundle, mut split) = load();
+    assert!(
+        matches!(split.stage_memory(), StageMemory::KeysValues { .. }),
+        "the tiny bundle's stage graphs are used by default"
+    );
+    let mut whole = Backend::load(
+        &bundle,
+        &BackendConfig {
+            ort_dylib: Some(ort_dylib()),
+            intra_threads: 1,
+            no_stage_cache: true,
+            ..BackendConfig::default()
+        },
+    )
+    .expect("unsplit sessions open");
+    assert!(matches!(
+        whole.stage_memory(),
+        StageMemory::Semantics { .. }
+    ));
+    let mut worst = (0.0f64, 0.0f64);
+    for c in cases() {
+        let req = request(&bundle, &c);
+        let a = engine::run_single_traced(&mut split, &bundle, &req, given_noise(&c)).unwrap();
+        let b = engine::run_single_traced(&mut whole, &bundle, &req, given_noise(&c)).unwrap();
+        let ja = flat_joints(&a.result.samples[0].joints);
+        let jb = flat_joints(&b.result.samples[0].joints);
+        worst.0 = worst
+            .0
+            .max(max_abs(&a.trace.features[0], &b.trace.features[0]));
+        worst.1 = worst.1.max(max_abs(&ja, &jb));
+    }
+    println!(
+        "split vs unsplit denoiser over the golden cases: features {:e}, joints {:e} m",
+        worst.0, worst.1
+    );
+    assert!(worst.0 <= 1e-5, "features differ by {}", worst.0);
+    assert!(worst.1 <= 1e-5, "joints differ by {} m", worst.1);
 }
 
 #[test]

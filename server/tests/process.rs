@@ -336,6 +336,7 @@ async fn flags_and_variables_reach_the_server() {
         &[
             ("PMG_MAX_QUEUE_DELAY_MS", "7"),
             ("PMG_WORKERS", "3"),
+            ("PMG_NO_STAGE_CACHE", "true"),
             ("PMG_CORS_ORIGIN", "https://a.example,https://b.example"),
         ],
     );
@@ -378,10 +379,15 @@ async fn flags_and_variables_reach_the_server() {
     assert_eq!(r.status(), reqwest::StatusCode::OK);
     let limits = r.json::<Value>().await.unwrap()["limits"].clone();
     assert_eq!(
-        (&limits["engine_workers"], &limits["intra_op_threads"]),
-        (&Value::from(3), &Value::from(1)),
+        (
+            &limits["engine_workers"],
+            &limits["intra_op_threads"],
+            &limits["stage_graphs"]
+        ),
+        (&Value::from(3), &Value::from(1), &Value::from(false)),
         "{limits}"
     );
+    assert_eq!(f["stage_graphs"], Value::from(false), "{started}");
     for origin in ["https://a.example", "https://b.example"] {
         let r = common::http()
             .get(served.url("/healthz"))

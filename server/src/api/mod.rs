@@ -51,6 +51,9 @@ pub struct ApiConfig {
     /// `GET /v1/model` (the engine's own settings; `pmg serve` sets both).
     pub engine_workers: usize,
     pub intra_op_threads: usize,
+    /// Whether the engine runs the denoiser split at the stage boundary (the bundle's
+    /// `prepare` and `step` graphs), reported by `GET /v1/model`.
+    pub stage_graphs: bool,
     /// When set, `/v1/*` and `pmg.v1.MotionGenerator` require `Bearer <key>`.
     pub api_key: Option<ApiKey>,
     /// Origins allowed by CORS (`*`: any); empty: no CORS headers at all.
@@ -67,6 +70,7 @@ impl Default for ApiConfig {
             queue_capacity: 64,
             engine_workers: 1,
             intra_op_threads: 1,
+            stage_graphs: false,
             api_key: None,
             cors_origins: Vec::new(),
             studio: true,
@@ -385,6 +389,7 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "queue_capacity": config.queue_capacity,
             "engine_workers": config.engine_workers,
             "intra_op_threads": config.intra_op_threads,
+            "stage_graphs": config.stage_graphs,
             "api_key_required": config.api_key.is_some(),
         },
         "text_encoder": {

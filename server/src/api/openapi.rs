@@ -382,6 +382,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                             "queue_capacity": {"type": "integer"},
                             "engine_workers": {"type": "integer", "description": "Engine workers: each runs jobs on its own ONNX Runtime sessions, all fed from one queue."},
                             "intra_op_threads": {"type": "integer", "description": "ONNX Runtime intra-op threads per session (0: ONNX Runtime's choice)."},
+                            "stage_graphs": {"type": "boolean", "description": "Whether the engine runs the denoiser split at the stage boundary (the bundle's prepare and step graphs: what a stage's steps share is computed once per stage). Same motion either way."},
                             "api_key_required": {"type": "boolean", "description": "Whether /v1/* needs `Authorization: Bearer <key>`."}
                         }
                     },

@@ -12,12 +12,12 @@ use std::sync::atomic::Ordering::Relaxed;
 use std::sync::Arc;
 use std::time::Instant;
 
-use crate::backend::{Backend, DenoiseBatch, FsdBatch};
+use crate::backend::{Backend, DenoiseBatch, FsdBatch, StageMemory};
 use crate::bundle::Bundle;
 use crate::metrics::METRICS;
 use crate::unipc;
 
-use super::job::{End, Footprint, Job, Phase, UncondText};
+use super::job::{End, Footprint, FsdOutputs, Job, Phase, UncondText};
 use super::Counters;
 
 pub(crate) struct Batcher {
@@ -28,6 +28,9 @@ pub(crate) struct Batcher {
     unipc_cfg: unipc::Config,
     fsd_in: FsdBatch,
     fsd_out: Vec<f32>,
+    /// `prepare`'s outputs, with the stage graphs.
+    frame_kv: Vec<f32>,
+    text_kv: Vec<f32>,
     den_in: DenoiseBatch,
     den_out: Vec<f32>,
     /// Jobs finished or gone in the last tick (kept when `keep_done`, for run_single).
@@ -47,6 +50,8 @@ impl Batcher {
             unipc_cfg,
             fsd_in: FsdBatch::default(),
             fsd_out: Vec::new(),
+            frame_kv: Vec::new(),
+            text_kv: Vec::new(),
             den_in: DenoiseBatch::default(),
             den_out: Vec::new(),
             done: Vec::new(),
@@ -218,12 +223,30 @@ impl Batcher {
         }
         let _span = tracing::debug_span!("fsd", jobs = idx.len(), rows = b).entered();
         let t0 = Instant::now();
-        let res = backend.fsd(&self.fsd_in, &mut self.fsd_out);
+        let memory = backend.stage_memory();
+        let mut res = backend.fsd(&self.fsd_in, &mut self.fsd_out);
+        if res.is_ok() && matches!(memory, StageMemory::KeysValues { .. }) {
+            // the stage's keys and values, from the same rows, once for all its steps
+            res = backend.prepare(
+                &self.fsd_in,
+                &self.fsd_out,
+                &mut self.frame_kv,
+                &mut self.text_kv,
+            );
+        }
         METRICS.fsd_seconds.observe(t0.elapsed().as_secs_f64());
         match res {
             Ok(()) => {
+                let out = FsdOutputs {
+                    l,
+                    c,
+                    memory,
+                    semantics: &self.fsd_out,
+                    frame_kv: &self.frame_kv,
+                    text_kv: &self.text_kv,
+                };
                 for (&i, &r0) in idx.iter().zip(&offsets) {
-                    self.jobs[i].read_fsd(&self.fsd_out, r0, l, dims.d_model, uncond);
+                    self.jobs[i].read_fsd(&out, r0, uncond);
                 }
             }
             Err(e) => {
@@ -258,13 +281,12 @@ impl Batcher {
             .map(|&i| self.jobs[i].max_text_len(uncond))
             .max()
             .unwrap_or(1);
-        let d = backend.dims().d_model;
-        self.den_in.reset(b, g, c, l, d);
+        self.den_in.reset(b, g, c, l, backend.stage_memory());
         let mut row = 0;
         let mut offsets = Vec::with_capacity(idx.len());
         for &i in &idx {
             offsets.push(row);
-            self.jobs[i].write_denoise(&mut self.den_in, row, uncond, d);
+            self.jobs[i].write_denoise(&mut self.den_in, row, uncond);
             row += self.jobs[i].rows();
         }
         let _span = tracing::debug_span!("denoise", jobs = idx.len(), rows = b, g, c, l).entered();

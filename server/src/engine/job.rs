@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use tokio::sync::mpsc;
 
-use crate::backend::{DenoiseBatch, FsdBatch};
+use crate::backend::{DenoiseBatch, FsdBatch, StageMemory};
 use crate::bundle::Bundle;
 use crate::metrics::METRICS;
 use crate::motion::{self, EncodedKeyframes, FEATURE_DIM};
@@ -133,11 +133,32 @@ struct SampleState {
     unipc: Option<unipc::State>,
     /// Cond slot values of this stage `[C_k * 267]`.
     cond: Vec<f32>,
-    /// Frame-aware semantics of this stage `[L * d]`, cond and uncond branch.
-    sem_c: Vec<f32>,
-    sem_u: Vec<f32>,
+    /// What this stage's denoiser calls share, cond branch then uncond branch.
+    memory: [BranchMemory; 2],
     /// The output of the whole motion, once the last stage is done.
     output: Option<Output>,
+}
+
+/// One branch's share of a stage ([`StageMemory`]): the semantics `[len * d]`, or the
+/// stage graphs' keys and values `frame_kv [C_k * width]`, `text_kv [len * width]`.
+#[derive(Default)]
+struct BranchMemory {
+    semantics: Vec<f32>,
+    frame_kv: Vec<f32>,
+    text_kv: Vec<f32>,
+}
+
+/// One FSD call's outputs (and `prepare`'s, with the stage graphs), for the jobs to
+/// take their rows from.
+pub(crate) struct FsdOutputs<'a> {
+    pub l: usize,
+    pub c: usize,
+    pub memory: StageMemory,
+    /// `[b, l, d]`; read with [`StageMemory::Semantics`].
+    pub semantics: &'a [f32],
+    /// `[b, c, width]` and `[b, l, width]`; read with [`StageMemory::KeysValues`].
+    pub frame_kv: &'a [f32],
+    pub text_kv: &'a [f32],
 }
 
 pub(crate) struct Job {
@@ -269,8 +290,7 @@ impl Job {
                 x: Vec::new(),
                 unipc: None,
                 cond: Vec::new(),
-                sem_c: Vec::new(),
-                sem_u: Vec::new(),
+                memory: Default::default(),
                 output: None,
             })
             .collect();
@@ -460,27 +480,29 @@ impl Job {
         }
     }
 
-    /// Take this job's semantics rows (`[rows, l, d]` of the call) and move to stepping.
-    pub(crate) fn read_fsd(
-        &mut self,
-        out: &[f32],
-        row0: usize,
-        l: usize,
-        d: usize,
-        uncond: &UncondText,
-    ) {
+    /// Take this job's rows of an FSD call (its semantics, or `prepare`'s keys and
+    /// values) and move to stepping.
+    pub(crate) fn read_fsd(&mut self, out: &FsdOutputs, row0: usize, uncond: &UncondText) {
         let branches = self.branches();
-        let lc = self.lc;
+        let (l, c) = (out.l, out.c);
+        let nc = self.cond_pos.len();
         for (i, s) in self.samples.iter_mut().enumerate() {
             for branch in 0..branches {
                 let row = row0 + i * branches + branch;
-                let (dst, len) = if branch == 0 {
-                    (&mut s.sem_c, lc)
-                } else {
-                    (&mut s.sem_u, uncond.len)
-                };
-                dst.clear();
-                dst.extend_from_slice(&out[row * l * d..row * l * d + len * d]);
+                let len = if branch == 0 { self.lc } else { uncond.len };
+                let mem = &mut s.memory[branch];
+                match out.memory {
+                    StageMemory::Semantics { d_model: d } => {
+                        let at = row * l * d;
+                        copy_into(&mut mem.semantics, &out.semantics[at..at + len * d]);
+                    }
+                    StageMemory::KeysValues { width: w } => {
+                        let at = row * c * w;
+                        copy_into(&mut mem.frame_kv, &out.frame_kv[at..at + nc * w]);
+                        let at = row * l * w;
+                        copy_into(&mut mem.text_kv, &out.text_kv[at..at + len * w]);
+                    }
+                }
             }
         }
         if let Phase::Fsd(k) = self.phase {
@@ -489,13 +511,7 @@ impl Job {
     }
 
     /// Write this job's denoiser rows at `row0` (the batch is already reset to zeros).
-    pub(crate) fn write_denoise(
-        &self,
-        b: &mut DenoiseBatch,
-        row0: usize,
-        uncond: &UncondText,
-        d: usize,
-    ) {
+    pub(crate) fn write_denoise(&self, b: &mut DenoiseBatch, row0: usize, uncond: &UncondText) {
         let (g, c, l) = (b.g, b.c, b.l);
         let ng = self.targets.len();
         let nc = self.cond_pos.len();
@@ -511,16 +527,22 @@ impl Job {
                 b.x_pos[row * g..row * g + ng].copy_from_slice(&self.targets);
                 b.x_valid[row * g..row * g + ng].fill(true);
                 b.t[row] = t;
-                b.cond[row * c * FEATURE_DIM..(row * c + nc) * FEATURE_DIM]
-                    .copy_from_slice(&s.cond);
-                b.cond_pos[row * c..row * c + nc].copy_from_slice(&self.cond_pos);
                 b.cond_kind[row * c..row * c + nc].copy_from_slice(&self.cond_kind);
-                let (sem, len) = if branch == 0 {
-                    (&s.sem_c, self.lc)
-                } else {
-                    (&s.sem_u, uncond.len)
-                };
-                b.semantics[row * l * d..row * l * d + len * d].copy_from_slice(sem);
+                let len = if branch == 0 { self.lc } else { uncond.len };
+                let mem = &s.memory[branch];
+                match b.memory {
+                    StageMemory::Semantics { d_model: d } => {
+                        b.cond[row * c * FEATURE_DIM..(row * c + nc) * FEATURE_DIM]
+                            .copy_from_slice(&s.cond);
+                        b.cond_pos[row * c..row * c + nc].copy_from_slice(&self.cond_pos);
+                        b.semantics[row * l * d..(row * l + len) * d]
+                            .copy_from_slice(&mem.semantics);
+                    }
+                    StageMemory::KeysValues { width: w } => {
+                        b.frame_kv[row * c * w..(row * c + nc) * w].copy_from_slice(&mem.frame_kv);
+                        b.text_kv[row * l * w..(row * l + len) * w].copy_from_slice(&mem.text_kv);
+                    }
+                }
                 b.text_valid[row * l..row * l + len].fill(true);
                 row += 1;
             }
@@ -729,4 +751,10 @@ impl Job {
             Sink::Channel(_) => Vec::new(),
         }
     }
+}
+
+/// Replace `dst`'s contents with `src`, keeping its allocation.
+fn copy_into(dst: &mut Vec<f32>, src: &[f32]) {
+    dst.clear();
+    dst.extend_from_slice(src);
 }

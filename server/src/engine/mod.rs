@@ -62,6 +62,8 @@ pub struct EngineConfig {
     pub intra_threads: usize,
     /// Run the int8 variants of the graphs that have one.
     pub int8: bool,
+    /// Run the unsplit denoiser even when the bundle has the stage graphs.
+    pub no_stage_cache: bool,
     /// Jobs stepped together at most (each takes `samples x 2` rows of a call).
     pub max_batch: usize,
     /// Padded cells of one denoiser call at most: rows (`samples x 2` per job) times
@@ -84,6 +86,7 @@ impl Default for EngineConfig {
             workers: 1,
             intra_threads: 0,
             int8: false,
+            no_stage_cache: false,
             max_batch: 8,
             max_batch_frames: 0,
             max_queue_delay: Duration::ZERO,
@@ -343,6 +346,7 @@ impl Engine {
             intra_threads: cfg.intra_threads,
             int8: cfg.int8,
             device: cfg.device,
+            no_stage_cache: cfg.no_stage_cache,
         };
         let counters = Arc::new(Counters::default());
         let mut workers = Vec::with_capacity(n);
@@ -363,6 +367,7 @@ impl Engine {
             max_queue_delay_ms = limits.max_delay.as_millis() as u64,
             queue_capacity = cfg.queue_capacity,
             device = %cfg.device,
+            stage_graphs = crate::backend::uses_stage_graphs(&bundle, cfg.int8, cfg.no_stage_cache),
             "engine started"
         );
         let shared = Arc::new(Shared {
