@@ -7,7 +7,10 @@ Variants (dynamic quantization, onnxruntime.quantization.quantize_dynamic, QInt8
 - shipped: the bundle's own *.int8.onnx (per-tensor FSD and denoiser);
 - per-channel: FSD and denoiser with per-channel weight scales;
 - per-channel, FSD only: the denoiser stays fp32;
-- per-channel, the first and last K MatMul/Gemm of the denoiser fp32 (K = 3, 8).
+- per-channel, the first and last K MatMul/Gemm of the denoiser fp32 (K = 3, 8);
+- block-wise: every weight MatMul of the FSD and denoiser as ONNX Runtime's MatMulNBits,
+  8-bit symmetric weights in blocks of 32, accuracy level 4 (int8 compute with the
+  activations quantized per block of 32 along the inner axis, not per tensor).
 And the sampler's own sensitivity: the fp32 denoiser's output multiplied by
 (1 + eps N(0, 1)) at every call, eps = 1e-4, 1e-3, 1e-2: how much a relative error of
 that size at the denoiser's output moves the motion after 3 stages x 10 steps.
@@ -74,6 +77,20 @@ def variant(src: Path, per_channel: bool, fp32: dict) -> Path:
     return d
 
 
+def blockwise(src: Path) -> Path:
+    """A copy of the bundle whose fsd/denoiser .int8.onnx are MatMulNBits (8 bits, block 32)."""
+    from onnxruntime.quantization.matmul_nbits_quantizer import MatMulNBitsQuantizer
+
+    d = Path(tempfile.mkdtemp(prefix="pmg-int8-")) / "b"
+    shutil.copytree(src, d)
+    for g in ("fsd", "denoiser"):
+        q = MatMulNBitsQuantizer(onnx.load(str(d / f"{g}.onnx")), bits=8, block_size=32, is_symmetric=True,
+                                 accuracy_level=4)
+        q.process()
+        onnx.save(q.model.model, str(d / f"{g}.int8.onnx"))
+    return d
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--bundle", required=True, type=Path)
@@ -90,6 +107,7 @@ def main() -> None:
                            ("per-channel, denoiser's first and last 3 matmuls fp32", True, {"denoiser": den[:3] + den[-3:]}),
                            ("per-channel, denoiser's first and last 8 matmuls fp32", True, {"denoiser": den[:8] + den[-8:]})]:
         rows.append((name, runner(variant(args.bundle, pc, fp32), True)))
+    rows.append(("block-wise (MatMulNBits 8-bit, block 32, accuracy level 4)", runner(blockwise(args.bundle), True)))
     print(f"{args.bundle}: {len(reqs)} requests x {SEEDS} seeds, 120 frames, K=3, 10 steps; "
           f"the denoiser has {len(den)} MatMul/Gemm nodes")
     print("| variant | mean joint deviation (cm) | max (cm) |\n|---|---|---|")

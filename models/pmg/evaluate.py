@@ -1335,6 +1335,19 @@ def _summary(ev: dict) -> str:
     return "\n".join(out)
 
 
+def keep_blocks(old: str, new: str) -> str:
+    """``new`` followed by every ``<!-- keep:NAME -->`` ... ``<!-- /keep:NAME -->`` block of
+    ``old`` (what other commands wrote into the same file, e.g. pmg-quality's)."""
+    import re
+
+    blocks = re.findall(r"<!-- keep:([\w-]+) -->.*?<!-- /keep:\1 -->", old, flags=re.S)
+    out = new.rstrip("\n") + "\n"
+    for name in blocks:
+        m = re.search(rf"<!-- keep:{name} -->.*?<!-- /keep:{name} -->", old, flags=re.S)
+        out += "\n" + m.group(0) + "\n"
+    return out
+
+
 def _stages_arg(s: str) -> list[int]:
     try:
         ks = [int(x) for x in s.split(",") if x.strip()]
@@ -1425,7 +1438,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if ev.get("figure"):
             href = Path(os.path.relpath(Path(ev["figure"]["path"]).resolve(),
                                         Path(a.results).resolve().parent)).as_posix()
-        Path(a.results).write_text(render_results(ev, href), encoding="utf-8")
+        old = Path(a.results).read_text(encoding="utf-8") if Path(a.results).is_file() else ""
+        Path(a.results).write_text(keep_blocks(old, render_results(ev, href)), encoding="utf-8")
         log(f"wrote {a.results}")
     print(_summary(ev))
     return 0
