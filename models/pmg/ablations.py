@@ -159,12 +159,47 @@ def _cell(c: dict, nd: int = 3) -> str:
     return f"{c['mean']:.{nd}f}" + (f" ± {c['ci95']:.{nd}f}" if c["ci95"] is not None else "")
 
 
+def _row_of(res: dict, table: str, value) -> dict:
+    key, _, fixed = TABLES[table]
+    st = next(x for x in res["settings"] if all(x[k] == fv for k, fv in {**fixed, key: value}.items()))
+    return res["summary"][setting_name(st)]
+
+
+def _lower(a: dict, b: dict) -> bool | None:
+    """Whether a's mean is below b's with the two 95% intervals apart (None: not measured)."""
+    if a["mean"] is None or b["mean"] is None:
+        return None
+    return a["mean"] + (a["ci95"] or 0.0) < b["mean"] - (b["ci95"] or 0.0)
+
+
+def verdicts(res: dict) -> list[str]:
+    """The paper's claims, each with the figures that decide it here: "holds" when the two
+    rows' 95% intervals are apart in the claimed direction, else "not shown"."""
+    out = []
+    tables = res["config"]["tables"]
+    claims = []
+    if "given" in tables:
+        claims += [("more given frames lower FID (Table VII)", "given", 4, 0, "fid"),
+                   ("more given frames lower AVE_root (Table VII)", "given", 4, 0, "ave_root")]
+    if "stages" in tables:
+        claims += [("K = 3 stages beat K = 1 on FID (Table V)", "stages", 3, 1, "fid"),
+                   ("K = 3 stages beat K = 1 on AVE_root (Table V)", "stages", 3, 1, "ave_root")]
+    for text, table, better, worse, metric in claims:
+        a, b = _row_of(res, table, better)[metric], _row_of(res, table, worse)[metric]
+        ok = _lower(a, b)
+        word = {True: "**holds**", False: "**not shown**", None: "not measured"}[ok]
+        out.append(f"- {text}: {word} ({TABLES[table][0]} {better:g}: {_cell(a, 4)}; "
+                   f"{TABLES[table][0]} {worse:g}: {_cell(b, 4)}).")
+    return out
+
+
 def render(res: dict) -> str:
     s = res["summary"]
     cfg = res["config"]
     lines = [f"<!-- keep:{BLOCK} -->", "## Distribution metrics and the paper's ablations (issue 12)", "",
              f"Command: `{cfg['command']}` ({res['seconds'] / 60:.0f} min, {cfg['machine']}). Evaluator: "
-             f"`{cfg['evaluator']}` (its own scores below). Model: `{cfg['model_id']}`. "
+             f"`{cfg['evaluator']}` (its own scores below). Model: `{cfg['model_id']}`"
+             + (f" at training step {cfg['model_steps']:,}" if cfg.get("model_steps") else "") + ". "
              f"{cfg['replications']} replications of {cfg['samples']} test samples each "
              f"(the paper uses 20 replications of the whole test set; this is what the CPU allows), "
              f"mean ± 95% CI half-width. Motions from the Python reference sampler on the bundle's "
@@ -198,6 +233,10 @@ def render(res: dict) -> str:
         lines.append("")
     if cfg.get("figure"):
         lines += [f"![FID and AVE_root against given frames and stages]({cfg['figure']})", ""]
+    said = verdicts(res)
+    if said:
+        lines += ["**The paper's claims on our data** (holds: the two rows' 95% intervals are apart in the "
+                  "claimed direction):", "", *said, ""]
     lines += [f"<!-- /keep:{BLOCK} -->"]
     return "\n".join(lines) + "\n"
 
@@ -272,7 +311,8 @@ def main(argv: Sequence[str] | None = None) -> int:
               mm_texts=a.mm_texts, mm_count=a.mm_count, defaults=model.defaults, log=lambda m: print(m, file=sys.stderr))
     scores_file = ev_path.parent / "scores.json"
     res["config"] = {"command": "pmg-quality " + shlex.join(sys.argv[1:] if argv is None else list(argv)),
-                     "bundle": a.bundle, "model_id": model.model_id, "evaluator": str(ev_path),
+                     "bundle": a.bundle, "model_id": model.model_id, "model_steps": model.info.get("training_steps"),
+                     "evaluator": str(ev_path),
                      "evaluator_scores": json.loads(scores_file.read_text()) if scores_file.is_file() else None,
                      "tables": tables, "replications": a.replications, "samples": a.samples, "mm_texts": a.mm_texts,
                      "mm_count": a.mm_count, "machine": f"{platform.machine()}, {a.threads or 'default'} thread(s)",

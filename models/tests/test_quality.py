@@ -156,7 +156,7 @@ def test_the_ablation_run_scores_every_row_and_writes_its_block(synth, tmp_path)
                      "tables": ["given"], "replications": 2, "samples": 12, "mm_texts": 2, "mm_count": 2,
                      "machine": "test"}
     block = A.render(res)
-    assert "| given = 4 |" in block and "| real |" in block
+    assert "| given = 4 |" in block and "| real |" in block and "more given frames lower FID" in block
     doc = A.replace_block("# Results\n\nold text\n", block)
     assert doc.count("<!-- keep:quality -->") == 1 and "old text" in doc
     again = A.replace_block(doc, block.replace("given = 4", "given = four"))

@@ -1,8 +1,10 @@
 //! The engine tick: one padded call per graph for every job that needs it.
 //!
 //! Each tick runs, in order, the text encoder for new jobs, the FSD for jobs starting
-//! a stage, and the denoiser for every stepping job, so a job can join between any two
-//! steps and leave as soon as it is done (continuous batching). Padding is exact:
+//! a stage (followed, with the bundle's stage graphs, by `prepare` on the same rows: the
+//! keys and values every step of the stage reuses), and the denoiser (or `step`) for
+//! every stepping job, so a job can join between any two steps and leave as soon as it
+//! is done (continuous batching). Padding is exact:
 //! padded text tokens are masked (`text_valid`), padded cond slots have kind 0 and
 //! padded targets `x_valid = false`, so a row's numbers do not depend on its
 //! neighbours. A failed call fails only the jobs that were in it.
