@@ -4,6 +4,8 @@ ablation tables (given frames, stages K, guidance, steps), over replications wit
 
     pmg-quality --bundle models/bundles/default --evaluator models/evaluator/bandai/checkpoint.pt \
         --data models/data/bandai --results docs/results.md
+    pmg-quality --compare "tau 0=a.json" "tau 0.3=b.json" --title "..." --block quality-tau \
+        --results docs/results.md      # rows of earlier runs (--json) side by side, one block
 
 Protocol. A replication r draws ``--samples`` test samples (seeded by r; the same draw for
 every setting, so the rows are paired). For each: its first caption, its own length, and g
@@ -241,6 +243,33 @@ def render(res: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
+def render_comparison(runs: dict[str, dict], title: str, block: str, note: str = "") -> str:
+    """Rows of several runs (label -> pmg-quality's JSON) in one table: every setting the
+    runs share, each run's row under it, with the real row of the first."""
+    labels = list(runs)
+    first = runs[labels[0]]
+    shared = [st for st in first["settings"] if all(st in r["settings"] for r in runs.values())]
+    head = "| setting | run | FID ↓ | R-top1 ↑ | MM-Dist ↓ | Diversity → | MModality | AVE_root ↓ |"
+    lines = [f"<!-- keep:{block} -->", f"### {title}", ""]
+    if note:
+        lines += [note, ""]
+    lines += [head, "|---|---|---|---|---|---|---|---|"]
+
+    def row(setting, label, c):
+        return (f"| {setting} | {label} | {_cell(c['fid'])} | {_cell(c['r1'])} | {_cell(c['mm_dist'])} | "
+                f"{_cell(c['diversity'])} | {_cell(c['multimodality'])} | {_cell(c['ave_root'], 4)} |")
+
+    lines.append(row("real", labels[0], first["summary"]["real"]))
+    for st in shared:
+        name = setting_name(st)
+        for label in labels:
+            what = f"{st['given']} given, K = {st['stages']}, {st['steps']} steps, guidance {st['guidance']:g}"
+            lines.append(row(what, label, runs[label]["summary"][name]))
+    lines += ["", "Commands: " + "; ".join(f"{label}: `{r['config']['command']}`" for label, r in runs.items()),
+              "", f"<!-- /keep:{block} -->"]
+    return "\n".join(lines) + "\n"
+
+
 def write_figure(res: dict, path: Path) -> None:
     import matplotlib
 
@@ -285,9 +314,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     from pmg.evaluator import load_evaluator
 
     p = argparse.ArgumentParser(prog="pmg-quality", description=__doc__.splitlines()[0])
-    p.add_argument("--bundle", required=True)
-    p.add_argument("--evaluator", required=True, help="pmg-train-evaluator's checkpoint.pt")
-    p.add_argument("--data", required=True, help="dataset root with a test split")
+    p.add_argument("--bundle")
+    p.add_argument("--evaluator", help="pmg-train-evaluator's checkpoint.pt")
+    p.add_argument("--data", help="dataset root with a test split")
+    p.add_argument("--compare", nargs="+", metavar="LABEL=JSON",
+                   help="no generation: put the rows of earlier runs' --json side by side (with --results)")
+    p.add_argument("--title", default="Comparison", help="with --compare: the table's title")
+    p.add_argument("--note", default="", help="with --compare: a sentence under the title")
+    p.add_argument("--block", default=BLOCK + "-compare", help="with --compare: the block of --results it owns")
     p.add_argument("--split", default="test")
     p.add_argument("--tables", default="given,stages,guidance,steps")
     p.add_argument("--replications", type=int, default=3)
@@ -299,6 +333,23 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--results", default=None, help="markdown file whose quality block is (re)written")
     p.add_argument("--figure", default=None, help="PNG of FID and AVE_root against given frames and K")
     a = p.parse_args(argv)
+    if a.compare:
+        runs = {}
+        for spec in a.compare:
+            label, sep, path = spec.partition("=")
+            if not sep or not Path(path).is_file():
+                p.error(f"--compare: {spec!r} is not LABEL=JSON with an existing file")
+            runs[label] = json.loads(Path(path).read_text())
+        text = render_comparison(runs, a.title, a.block, a.note)
+        if a.results:
+            path = Path(a.results)
+            old = path.read_text(encoding="utf-8") if path.is_file() else ""
+            path.write_text(replace_block(old, text, a.block), encoding="utf-8")
+        print(text)
+        return 0
+    missing = [f"--{k}" for k in ("bundle", "evaluator", "data") if not getattr(a, k)]
+    if missing:
+        p.error(f"{', '.join(missing)} required (or --compare)")
     tables = [t.strip() for t in a.tables.split(",") if t.strip()]
     bad = [t for t in tables if t not in TABLES]
     if bad:

@@ -163,3 +163,8 @@ def test_the_ablation_run_scores_every_row_and_writes_its_block(synth, tmp_path)
     assert again.count("<!-- keep:quality -->") == 1 and "given = four" in again and "given = 4 |" not in again
     kept = keep_blocks(again, "# Results (rewritten by pmg-eval)\n")
     assert kept.startswith("# Results (rewritten") and "given = four" in kept
+    # --compare: two runs' rows side by side, in a block of its own next to the first
+    cmp = A.render_comparison({"tau 0": res, "tau 0.3": res}, "tau", "quality-tau")
+    assert cmp.count("| tau 0.3 |") == 4 and cmp.count("| tau 0 |") == 5  # 4 settings each, + the real row
+    both = A.replace_block(kept, cmp, "quality-tau")
+    assert "given = four" in both and both.count("<!-- keep:quality-tau -->") == 1
