@@ -84,7 +84,10 @@ def is_current(out: Path, cfg: dict, int8: bool) -> bool:
         return False
     if man.get("text_encoder", {}).get("kind") != cfg["text"]["kind"]:
         return False
-    has8 = all(spec.get("int8") for g, spec in man.get("graphs", {}).items() if g != "text_encoder")
+    graphs = man.get("graphs", {})
+    if not {"prepare", "step"} <= set(graphs):  # exported before the stage graphs
+        return False
+    has8 = all(graphs.get(g, {}).get("int8") for g in ("fsd", "denoiser"))
     return has8 or not int8
 
 
