@@ -180,6 +180,19 @@ fn json_error(err: serde_path_to_error::Error<serde_json::Error>) -> ApiError {
             // serde names a missing field inside its message ("missing field
             // `frames`") while the path is the enclosing object, so join the
             // two; for an unknown field the path already ends with its key.
+            if unknown && backticked(&text) == Some("") {
+                // a key with an empty name: there is no field to name, so say where it is
+                let at = path.trim_end_matches('.');
+                let whose = if at.is_empty() {
+                    "the request body".to_owned()
+                } else {
+                    format!("the request body at {at}")
+                };
+                return ApiError::Schema {
+                    field: None,
+                    message: format!("{whose} has a key with an empty name: {text}"),
+                };
+            }
             let field = match (path.as_str(), backticked(&text)) {
                 (".", Some(name)) if missing || unknown => Some(name.to_owned()),
                 (parent, Some(name)) if missing => Some(format!("{parent}.{name}")),
