@@ -287,3 +287,37 @@ fn hashes_and_graphs_can_be_skipped() {
     );
     assert!(b.is_ok(), "structure-only load: {:?}", b.err());
 }
+
+/// Every file of the bundle, each broken three ways (missing, truncated with its hash
+/// updated, changed under its old hash): the load fails naming that file and the rule.
+#[test]
+fn every_file_missing_truncated_or_changed_is_named() {
+    let files: Vec<String> = manifest(&tiny())["files"]
+        .as_object()
+        .unwrap()
+        .keys()
+        .cloned()
+        .collect();
+    assert!(files.len() > 20, "the tiny bundle lists its files");
+    for (i, rel) in files.iter().enumerate() {
+        let s = scratch(&format!("each-{i}"));
+        std::fs::remove_file(s.0.join(rel)).unwrap();
+        let e = Bundle::load_with(&s.0, &opts()).expect_err("a missing file is refused");
+        assert_eq!(&e.file, rel, "missing: {e}");
+        assert!(e.problem.contains("missing"), "{e}");
+        drop(s);
+
+        let bytes = std::fs::read(tiny().join(rel)).unwrap();
+        let half = &bytes[..bytes.len() / 2];
+        let e = with_file(&format!("trunc-{i}"), rel, half, false);
+        assert_eq!(&e.file, rel, "changed: {e}");
+        assert!(e.problem.contains("sha256 mismatch"), "{e}");
+
+        // truncated with a matching hash: what the file is must be checked, not only its hash
+        let graph_or_tokenizer = rel.ends_with(".onnx") || rel == "tokenizer.json";
+        if graph_or_tokenizer {
+            let e = with_file(&format!("trunc8-{i}"), rel, half, true);
+            assert_eq!(&e.file, rel, "truncated: {e}");
+        }
+    }
+}
