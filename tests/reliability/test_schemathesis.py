@@ -4,7 +4,7 @@ and invalid, every operation) never get a 5xx (its `not_a_server_error` check).
 Schemathesis lives in its own environment, tests/reliability/.venv (PyPI package
 `schemathesis`, pinned below), made on first use, so that it does not touch models/.venv.
 The number of examples is bounded so that the run stays well under two minutes on the
-tiny bundle; PMG_SCHEMATHESIS_EXAMPLES changes it.
+tiny bundle; PMG_SCHEMATHESIS_EXAMPLES changes it (200 gives over 1,000 cases).
 """
 
 from __future__ import annotations
@@ -22,7 +22,7 @@ HERE = Path(__file__).resolve().parent
 VENV = HERE / ".venv"
 SCHEMATHESIS_VERSION = "4.32.5"
 EXAMPLES = int(os.environ.get("PMG_SCHEMATHESIS_EXAMPLES", "50"))
-TIME_LIMIT = 150
+TIME_LIMIT = max(150, 3 * EXAMPLES)  # seconds; the run scales with the examples
 
 
 def schemathesis() -> Path:
