@@ -13,6 +13,7 @@ pub mod auth;
 pub mod error;
 pub mod grpc;
 pub mod http;
+pub mod listen;
 pub mod observe;
 pub mod openapi;
 pub mod pipeline;
@@ -218,8 +219,7 @@ impl Server {
         let http_stopped = stopped.clone();
         let router = http::router(state.clone());
         let http_task = tokio::spawn(async move {
-            axum::serve(http_listener, router)
-                .with_graceful_shutdown(wait_for_stop(http_stopped))
+            listen::serve_http(http_listener, router, wait_for_stop(http_stopped))
                 .await
                 .map_err(|e| e.to_string())
         });
