@@ -347,7 +347,8 @@ def markdown(res: dict) -> str:
         "",
         f"Bundle `{b['bundle']}` (`{b['model_id']}`): d_model {mo['d_model']}, {mo['fsd_layers']} FSD + "
         f"{mo['tgb_layers']} TGB layers, {mo['heads']} heads, FFN {mo['ffn']}, {b['parameters']:,} generator "
-        f"parameters, random weights, text encoder `{b['text_encoder']}`; int8 graphs: "
+        f"parameters, {'random weights' if b['model_id'] == 'pmg-paper-random' else 'trained weights'}, "
+        f"text encoder `{b['text_encoder']}`; int8 graphs: "
         f"{', '.join(b['int8_graphs']) or 'none'}; {built}.",
         f"Request: {r['frames']} frames, 1 keyframe (\"{kf['pose']}\", server/web/poses.json, at frame {kf['frame']}), "
         f"K = {r['stages']} stages, {r['steps']} steps, guidance {r['guidance']} (CFG), \"{r['text']}\", seed "
