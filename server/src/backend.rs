@@ -179,10 +179,17 @@ pub enum StageMemory {
     KeysValues { width: usize },
 }
 
+impl Default for StageMemory {
+    /// A batch not yet filled (its sizes are set by [`DenoiseBatch::reset`]).
+    fn default() -> StageMemory {
+        StageMemory::Semantics { d_model: 0 }
+    }
+}
+
 /// The denoiser inputs of one call, `[b, ...]` row-major, padding zero/false. With
 /// [`StageMemory::KeysValues`], `cond`, `cond_pos` and `semantics` stay empty and
 /// `frame_kv`, `text_kv` are filled instead.
-#[derive(Debug, Clone)]
+#[derive(Debug, Default, Clone)]
 pub struct DenoiseBatch {
     pub b: usize,
     pub g: usize,
@@ -202,29 +209,6 @@ pub struct DenoiseBatch {
     pub text_valid: Vec<bool>,
 }
 
-impl Default for DenoiseBatch {
-    fn default() -> DenoiseBatch {
-        DenoiseBatch {
-            b: 0,
-            g: 0,
-            c: 0,
-            l: 0,
-            memory: StageMemory::Semantics { d_model: 0 },
-            x: Vec::new(),
-            x_pos: Vec::new(),
-            x_valid: Vec::new(),
-            t: Vec::new(),
-            cond: Vec::new(),
-            cond_pos: Vec::new(),
-            cond_kind: Vec::new(),
-            semantics: Vec::new(),
-            frame_kv: Vec::new(),
-            text_kv: Vec::new(),
-            text_valid: Vec::new(),
-        }
-    }
-}
-
 impl DenoiseBatch {
     pub fn reset(&mut self, b: usize, g: usize, c: usize, l: usize, memory: StageMemory) {
         self.b = b;
@@ -238,13 +222,17 @@ impl DenoiseBatch {
         refill(&mut self.t, b, 0);
         refill(&mut self.cond_kind, b * c, 0);
         refill(&mut self.text_valid, b * l, false);
-        let (sem, kv) = match memory {
-            StageMemory::Semantics { d_model } => (d_model, 0),
-            StageMemory::KeysValues { width } => (0, width),
+        // each path's inputs sized, the other path's left empty
+        let (cond, sem, kv) = match memory {
+            StageMemory::Semantics { d_model } => (true, d_model, 0),
+            StageMemory::KeysValues { width } => (false, 0, width),
         };
-        let full = if sem > 0 { 1 } else { 0 };
-        refill(&mut self.cond, full * b * c * FEATURE_DIM, 0.0);
-        refill(&mut self.cond_pos, full * b * c, 0);
+        refill(
+            &mut self.cond,
+            if cond { b * c * FEATURE_DIM } else { 0 },
+            0.0,
+        );
+        refill(&mut self.cond_pos, if cond { b * c } else { 0 }, 0);
         refill(&mut self.semantics, b * l * sem, 0.0);
         refill(&mut self.frame_kv, b * c * kv, 0.0);
         refill(&mut self.text_kv, b * l * kv, 0.0);
@@ -254,6 +242,12 @@ impl DenoiseBatch {
 fn refill<T: Clone>(v: &mut Vec<T>, n: usize, x: T) {
     v.clear();
     v.resize(n, x);
+}
+
+/// Replace `dst`'s contents with `src`, keeping its allocation.
+pub(crate) fn copy_into(dst: &mut Vec<f32>, src: &[f32]) {
+    dst.clear();
+    dst.extend_from_slice(src);
 }
 
 /// Whether a backend on `bundle` runs the denoiser split: the bundle has the stage
@@ -473,9 +467,10 @@ impl Backend {
                 graph: "fsd",
                 message: e.to_string(),
             })?;
-        let sem = extract(&outputs["semantics"], "fsd", &[b, l, self.dims.d_model])?;
-        out.clear();
-        out.extend_from_slice(sem);
+        copy_into(
+            out,
+            extract(&outputs["semantics"], "fsd", &[b, l, self.dims.d_model])?,
+        );
         Ok(())
     }
 
@@ -507,12 +502,14 @@ impl Backend {
                 graph: "prepare",
                 message: e.to_string(),
             })?;
-        let fk = extract(&outputs["frame_kv"], "prepare", &[b, c, w])?;
-        frame_kv.clear();
-        frame_kv.extend_from_slice(fk);
-        let tk = extract(&outputs["text_kv"], "prepare", &[b, l, w])?;
-        text_kv.clear();
-        text_kv.extend_from_slice(tk);
+        copy_into(
+            frame_kv,
+            extract(&outputs["frame_kv"], "prepare", &[b, c, w])?,
+        );
+        copy_into(
+            text_kv,
+            extract(&outputs["text_kv"], "prepare", &[b, l, w])?,
+        );
         Ok(())
     }
 
@@ -566,9 +563,7 @@ impl Backend {
             graph,
             message: e.to_string(),
         })?;
-        let x0 = extract(&outputs["x0"], graph, &[b, g, FEATURE_DIM])?;
-        out.clear();
-        out.extend_from_slice(x0);
+        copy_into(out, extract(&outputs["x0"], graph, &[b, g, FEATURE_DIM])?);
         Ok(())
     }
 }

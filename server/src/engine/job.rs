@@ -21,7 +21,7 @@ use std::time::Instant;
 
 use tokio::sync::mpsc;
 
-use crate::backend::{DenoiseBatch, FsdBatch, StageMemory};
+use crate::backend::{copy_into, DenoiseBatch, FsdBatch, StageMemory};
 use crate::bundle::Bundle;
 use crate::metrics::METRICS;
 use crate::motion::{self, EncodedKeyframes, FEATURE_DIM};
@@ -751,10 +751,4 @@ impl Job {
             Sink::Channel(_) => Vec::new(),
         }
     }
-}
-
-/// Replace `dst`'s contents with `src`, keeping its allocation.
-fn copy_into(dst: &mut Vec<f32>, src: &[f32]) {
-    dst.clear();
-    dst.extend_from_slice(src);
 }
