@@ -39,6 +39,7 @@ import numpy as np
 
 from pmg import motion as M
 from pmg import quality as Q
+from pmg.evaluate import given_frames, load_model, replace_block
 
 BLOCK = "quality"  # the block of docs/results.md this command owns
 TABLES = {
@@ -99,10 +100,9 @@ def score(emb: np.ndarray, text_emb: np.ndarray, real_all: np.ndarray, joints: S
 def run(model, evaluator, items: Sequence[Item], *, tables: Sequence[str], replications: int, samples: int,
         mm_texts: int, mm_count: int, defaults: dict, log=print) -> dict:
     from pmg.evaluator import PooledText
-    from pmg.evaluate import given_frames
 
     text = PooledText()
-    real_all = evaluator.embed_motions([M.joints_to_hml(it.joints) for it in items])
+    real_all = evaluator.embed_motions([M.joints_to_hml(it.joints) for it in items])  # row i: items[i]
     settings: list[dict] = []
     for t in tables:
         key, values, fixed = TABLES[t]
@@ -119,8 +119,7 @@ def run(model, evaluator, items: Sequence[Item], *, tables: Sequence[str], repli
         chosen = [items[i] for i in pick]
         text_emb = evaluator.embed_texts(text([it.caption for it in chosen]))
         real_j = [it.joints for it in chosen]
-        real_emb = evaluator.embed_motions([M.joints_to_hml(j) for j in real_j])
-        raw["real"].append(score(real_emb, text_emb, real_all, real_j, real_j, None, np.random.default_rng([r, 1])))
+        raw["real"].append(score(real_all[pick], text_emb, real_all, real_j, real_j, None, np.random.default_rng([r, 1])))
         for s in settings:
             name = setting_name(s)
             gen, groups = [], []
@@ -161,10 +160,15 @@ def _cell(c: dict, nd: int = 3) -> str:
     return f"{c['mean']:.{nd}f}" + (f" ± {c['ci95']:.{nd}f}" if c["ci95"] is not None else "")
 
 
-def _row_of(res: dict, table: str, value) -> dict:
+def _setting_of(res: dict, table: str, value) -> str:
+    """The name of the setting that is `table`'s row for `value`."""
     key, _, fixed = TABLES[table]
     st = next(x for x in res["settings"] if all(x[k] == fv for k, fv in {**fixed, key: value}.items()))
-    return res["summary"][setting_name(st)]
+    return setting_name(st)
+
+
+def _row_of(res: dict, table: str, value) -> dict:
+    return res["summary"][_setting_of(res, table, value)]
 
 
 def _lower(a: dict, b: dict) -> bool | None:
@@ -230,8 +234,7 @@ def render(res: dict) -> str:
         key, values, fixed = TABLES[t]
         lines += [f"**{titles[t]}**", "", head, sep, row("real", "real")]
         for v in values:
-            st = next(x for x in res["settings"] if all(x[k] == fv for k, fv in {**fixed, key: v}.items()))
-            lines.append(row(f"{key} = {v:g}", setting_name(st)))
+            lines.append(row(f"{key} = {v:g}", _setting_of(res, t, v)))
         lines.append("")
     if cfg.get("figure"):
         lines += [f"![FID and AVE_root against given frames and stages]({cfg['figure']})", ""]
@@ -282,9 +285,8 @@ def write_figure(res: dict, path: Path) -> None:
         if t not in res["config"]["tables"]:
             ax.set_visible(False)
             continue
-        key, values, fixed = TABLES[t]
-        names = [setting_name(next(x for x in res["settings"] if all(x[k] == fv for k, fv in {**fixed, key: v}.items())))
-                 for v in values]
+        key, values, _ = TABLES[t]
+        names = [_setting_of(res, t, v) for v in values]
         for metric, color, axis in (("fid", "tab:blue", ax), ("ave_root", "tab:red", ax.twinx())):
             m = [s[n][metric]["mean"] for n in names]
             e = [s[n][metric]["ci95"] or 0.0 for n in names]
@@ -299,18 +301,7 @@ def write_figure(res: dict, path: Path) -> None:
     plt.close(fig)
 
 
-def replace_block(text: str, block: str, name: str = BLOCK) -> str:
-    """``text`` with its ``<!-- keep:name -->`` ... ``<!-- /keep:name -->`` block replaced by
-    ``block`` (appended when there is none)."""
-    a, b = f"<!-- keep:{name} -->", f"<!-- /keep:{name} -->"
-    i, j = text.find(a), text.find(b)
-    if i >= 0 and j > i:
-        return text[:i] + block.rstrip("\n") + text[j + len(b):]
-    return text.rstrip("\n") + "\n\n" + block
-
-
 def main(argv: Sequence[str] | None = None) -> int:
-    from pmg.evaluate import load_model
     from pmg.evaluator import load_evaluator
 
     p = argparse.ArgumentParser(prog="pmg-quality", description=__doc__.splitlines()[0])
@@ -379,7 +370,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     if a.results:
         path = Path(a.results)
         old = path.read_text(encoding="utf-8") if path.is_file() else ""
-        path.write_text(replace_block(old, render(res)), encoding="utf-8")
+        path.write_text(replace_block(old, render(res), BLOCK), encoding="utf-8")
     print(json.dumps(res["summary"]))
     return 0
 

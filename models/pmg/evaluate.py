@@ -45,6 +45,7 @@ import json
 import math
 import os
 import platform
+import re
 import shlex
 import sys
 import time
@@ -1335,17 +1336,29 @@ def _summary(ev: dict) -> str:
     return "\n".join(out)
 
 
+# Other commands own blocks of the results file (pmg-quality's) between these markers;
+# pmg-eval rewrites the rest of the file and keeps them.
+_ANY_BLOCK = re.compile(r"<!-- keep:([\w-]+) -->.*?<!-- /keep:\1 -->", re.S)
+
+
+def _block(name: str) -> re.Pattern:
+    n = re.escape(name)
+    return re.compile(rf"<!-- keep:{n} -->.*?<!-- /keep:{n} -->", re.S)
+
+
 def keep_blocks(old: str, new: str) -> str:
     """``new`` followed by every ``<!-- keep:NAME -->`` ... ``<!-- /keep:NAME -->`` block of
-    ``old`` (what other commands wrote into the same file, e.g. pmg-quality's)."""
-    import re
+    ``old``."""
+    return new.rstrip("\n") + "\n" + "".join("\n" + m.group(0) + "\n" for m in _ANY_BLOCK.finditer(old))
 
-    blocks = re.findall(r"<!-- keep:([\w-]+) -->.*?<!-- /keep:\1 -->", old, flags=re.S)
-    out = new.rstrip("\n") + "\n"
-    for name in blocks:
-        m = re.search(rf"<!-- keep:{name} -->.*?<!-- /keep:{name} -->", old, flags=re.S)
-        out += "\n" + m.group(0) + "\n"
-    return out
+
+def replace_block(text: str, block: str, name: str) -> str:
+    """``text`` with its ``<!-- keep:name -->`` ... ``<!-- /keep:name -->`` block replaced by
+    ``block`` (appended when there is none)."""
+    m = _block(name).search(text)
+    if m:
+        return text[: m.start()] + block.rstrip("\n") + text[m.end():]
+    return text.rstrip("\n") + "\n\n" + block
 
 
 def _stages_arg(s: str) -> list[int]:

@@ -157,9 +157,9 @@ def test_the_ablation_run_scores_every_row_and_writes_its_block(synth, tmp_path)
                      "machine": "test"}
     block = A.render(res)
     assert "| given = 4 |" in block and "| real |" in block and "more given frames lower FID" in block
-    doc = A.replace_block("# Results\n\nold text\n", block)
+    doc = A.replace_block("# Results\n\nold text\n", block, A.BLOCK)
     assert doc.count("<!-- keep:quality -->") == 1 and "old text" in doc
-    again = A.replace_block(doc, block.replace("given = 4", "given = four"))
+    again = A.replace_block(doc, block.replace("given = 4", "given = four"), A.BLOCK)
     assert again.count("<!-- keep:quality -->") == 1 and "given = four" in again and "given = 4 |" not in again
     kept = keep_blocks(again, "# Results (rewritten by pmg-eval)\n")
     assert kept.startswith("# Results (rewritten") and "given = four" in kept
