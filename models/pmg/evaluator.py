@@ -31,7 +31,7 @@ import json
 import math
 import sys
 import time
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Sequence
 
@@ -41,7 +41,7 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 from pmg import motion as M
-from pmg.model import sinusoid_table
+from pmg.model import dataclass_from_dict, sinusoid_table
 
 FORMAT = "pmg-evaluator/1"
 
@@ -63,11 +63,7 @@ class EvaluatorConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "EvaluatorConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown evaluator config keys: {sorted(unknown)}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d, "evaluator")
 
 
 class MotionEncoder(nn.Module):

@@ -34,6 +34,14 @@ import torch.nn as nn
 import torch.nn.functional as F
 
 
+def dataclass_from_dict(cls, d: dict, what: str):
+    """``cls(**d)``, refusing keys that are not fields of the dataclass."""
+    unknown = set(d) - {f.name for f in fields(cls)}
+    if unknown:
+        raise ValueError(f"unknown {what} config keys: {sorted(unknown)}")
+    return cls(**d)
+
+
 @dataclass
 class ModelConfig:
     motion_dim: int = 267
@@ -56,11 +64,7 @@ class ModelConfig:
 
     @classmethod
     def from_dict(cls, d: dict) -> "ModelConfig":
-        names = {f.name for f in fields(cls)}
-        unknown = set(d) - names
-        if unknown:
-            raise ValueError(f"unknown model config keys: {sorted(unknown)}")
-        return cls(**d)
+        return dataclass_from_dict(cls, d, "model")
 
     def to_dict(self) -> dict:
         return asdict(self)
