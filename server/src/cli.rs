@@ -6,7 +6,7 @@ use crate::api::auth::ApiKey;
 use crate::api::error::ApiError;
 use crate::api::types::{sample_file, GenerateResponse};
 use crate::api::validate::{self, Limits};
-use crate::api::{ApiConfig, Server, DEFAULT_BODY_LIMIT};
+use crate::api::{pipeline, ApiConfig, Server, DEFAULT_BODY_LIMIT};
 use crate::backend::{uses_stage_graphs, Device};
 use crate::bundle::{Bundle, LoadOptions};
 use crate::engine::{self, Engine, EngineConfig, EngineHandle};
@@ -507,14 +507,20 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
         .map_err(CliError::Invalid)?;
     let (formats, frames) = (validated.formats, validated.request.frames);
     let samples = validated.request.samples;
+    let windows = validated.windows.clone();
 
     // one request: one worker, a batch of one
     let handle = Engine::start(bundle.clone(), engine_config(&args.model, 1, 1, 1))
         .map_err(|e| CliError::Failed(format!("cannot start the engine: {e}")))?;
-    let result = engine::generate_blocking(&handle, validated.request);
+    let result = if windows.len() == 1 {
+        engine::generate_blocking(&handle, validated.request).map_err(|e| e.to_string())
+    } else {
+        // a motion longer than the model's window: its windows run one after another
+        run_windows(&handle, validated)
+    };
     handle.shutdown();
     handle.join();
-    let result = result.map_err(|e| CliError::Failed(e.to_string()))?;
+    let result = result.map_err(CliError::Failed)?;
     let seed = result.seed;
     let total_ms = result.timings.total_ms;
 
@@ -530,8 +536,8 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
     {
         write_npy(&args.out, &result).map_err(failed("cannot write the .npy file"))?;
     } else {
-        let response =
-            GenerateResponse::new(result, fps, frames, &formats).map_err(CliError::Failed)?;
+        let response = GenerateResponse::new(result, fps, frames, &windows, &formats)
+            .map_err(CliError::Failed)?;
         let json = serde_json::to_vec(&response).map_err(|e| CliError::Failed(e.to_string()))?;
         std::fs::write(&args.out, json)
             .map_err(|e| CliError::Failed(format!("cannot write {}: {e}", args.out.display())))?;
@@ -541,6 +547,24 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
         args.out.display()
     );
     Ok(())
+}
+
+/// Runs a request of several windows through the server's request path, on a runtime
+/// of its own (the CLI has none).
+fn run_windows(
+    handle: &EngineHandle,
+    validated: validate::Validated,
+) -> Result<crate::request::GenerateResult, String> {
+    let runtime = tokio::runtime::Builder::new_current_thread()
+        .enable_time()
+        .build()
+        .map_err(|e| format!("cannot start a runtime: {e}"))?;
+    runtime.block_on(async {
+        let deadline = pipeline::Deadline::after(std::time::Duration::from_secs(24 * 3600));
+        let mut job =
+            pipeline::start(handle, validated, deadline, None).map_err(|e| e.to_string())?;
+        job.finish().await.map_err(|e| e.to_string())
+    })
 }
 
 /// The request's `formats` for the output flags: joints, plus what they add (none: the

@@ -12,6 +12,8 @@
 //! - `backend`: the ONNX Runtime sessions (text encoder, FSD, denoiser).
 //! - `engine`: the job state machine and the thread that owns the backend.
 //! - `request`: what callers hand the engine and what they get back.
+//! - `timeline`: motions longer than one window or of several texts: the windows'
+//!   layout, their engine requests, and their assembly into one motion.
 //! - `api`: HTTP (axum) and gRPC (tonic) front ends, validation, errors, metrics.
 
 pub mod api;
@@ -30,4 +32,5 @@ pub mod output;
 pub mod partition;
 pub mod request;
 pub mod skeleton;
+pub mod timeline;
 pub mod unipc;

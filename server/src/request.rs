@@ -22,7 +22,9 @@ pub struct Keyframe {
     pub joints: Pose,
 }
 
-/// A validated generation request.
+/// A validated generation request. The engine runs requests of at most the model's
+/// `max_frames` and one text; a longer request, or one of several texts, is laid out
+/// in windows by `timeline`, which sends the engine one request per window.
 #[derive(Debug, Clone)]
 pub struct GenerateRequest {
     pub text: String,
@@ -44,6 +46,14 @@ pub struct GenerateRequest {
     pub foot_lock: bool,
 }
 
+/// A stretch of the timeline with its own text.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Segment {
+    pub text: String,
+    pub token_ids: Vec<i64>,
+    pub frames: usize,
+}
+
 /// Frames that one stage of one sample produced, in world space: the output stages
 /// run on the frames obtained so far, so the final result may still move them a
 /// little (later frames refine the root path between keyframes and the foot lock).
@@ -53,6 +63,24 @@ pub struct StageUpdate {
     /// 1-based stage number; `stages` is how many stages this request has.
     pub stage: usize,
     pub stages: usize,
+    /// 1-based window of the timeline this stage belongs to, of `windows` (1 of 1 for
+    /// a request that fits one window).
+    pub window: usize,
+    pub windows: usize,
+    pub frames: Vec<usize>,
+    /// One pose per entry of `frames`.
+    pub joints: Vec<Pose>,
+}
+
+/// The final frames of one window of one sample: what the window added to the
+/// timeline (its context frames came from the windows before).
+#[derive(Debug, Clone)]
+pub struct WindowUpdate {
+    pub sample: usize,
+    /// 1-based, of `windows`.
+    pub window: usize,
+    pub windows: usize,
+    /// Timeline frame indices, in order.
     pub frames: Vec<usize>,
     /// One pose per entry of `frames`.
     pub joints: Vec<Pose>,

@@ -24,7 +24,9 @@ use serde_json::{json, Map, Value};
 
 use pmg_server::api::error::ApiError;
 use pmg_server::api::grpc::{body_from_proto, proto};
-use pmg_server::api::validate::{bundle_tokenizer, parse_json, validate, Limits};
+use pmg_server::api::validate::{
+    bundle_tokenizer, parse_json, validate, Limits, MAX_TIMELINE_FRAMES,
+};
 use pmg_server::bundle::{Bundle, LoadOptions};
 
 mod common;
@@ -87,9 +89,22 @@ fn through_validation(body: pmg_server::api::validate::GenerateBody) -> Result<(
     let b = bundle();
     let v = validate(body, &Limits::of(b), bundle_tokenizer(b))?;
     let req = &v.request;
-    assert!(
-        req.frames >= b.manifest.motion.min_frames && req.frames <= b.manifest.motion.max_frames
+    let (min, max) = (b.manifest.motion.min_frames, b.manifest.motion.max_frames);
+    assert!(req.frames >= min && req.frames <= MAX_TIMELINE_FRAMES);
+    assert_eq!(
+        v.segments.iter().map(|s| s.frames).sum::<usize>(),
+        req.frames
     );
+    // the windows tile the motion, each fits the model (what the engine will check)
+    let mut next = 0;
+    for w in &v.windows {
+        assert!(
+            w.frames >= min && w.frames <= max && w.first_new() == next,
+            "{w:?}"
+        );
+        next = w.end();
+    }
+    assert_eq!(next, req.frames);
     assert!(req.keyframes.iter().all(|k| k.frame < req.frames));
     assert!(req.guidance.is_finite() && req.samples >= 1 && req.stages >= 1 && req.steps >= 1);
     for k in &req.keyframes {
@@ -213,6 +228,15 @@ fn near_schema() -> impl Strategy<Value = Value> {
             .boxed(),
         ),
         field(any::<bool>().prop_map(Value::from).boxed()),
+        field(
+            prop::collection::vec(
+                (text(), prop_oneof![0i64..300, any::<i64>()])
+                    .prop_map(|(t, f)| json!({"text": t, "frames": f})),
+                0..4,
+            )
+            .prop_map(Value::Array)
+            .boxed(),
+        ),
         prop::option::of(("[a-z]{1,8}", scalar())),
     )
         .prop_map(
@@ -227,12 +251,14 @@ fn near_schema() -> impl Strategy<Value = Value> {
                 samples,
                 formats,
                 foot_lock,
+                timeline,
                 extra,
             )| {
                 let mut o = Map::new();
                 for (k, v) in [
                     ("text", text),
                     ("frames", frames),
+                    ("timeline", timeline),
                     ("keyframes", kfs),
                     ("stages", stages),
                     ("steps", steps),
@@ -280,7 +306,8 @@ fn body_pose() -> impl Strategy<Value = Value> {
         })
 }
 
-/// A request every rule accepts (for the tiny bundle: 16..=196 frames, 32 tokens).
+/// A request every rule accepts (for the tiny bundle: 16..=2400 frames, windows of at
+/// most 196, 32 tokens): one text, or a timeline of the same frames cut in segments.
 fn valid_request() -> impl Strategy<Value = Value> {
     let texts = prop::sample::select(vec![
         "a person walks forward",
@@ -288,7 +315,9 @@ fn valid_request() -> impl Strategy<Value = Value> {
         "  a man waves his right hand  ",
         "walk",
     ]);
-    (16usize..=196).prop_flat_map(move |frames| {
+    prop_oneof![16usize..=196, 197usize..=MAX_TIMELINE_FRAMES].prop_flat_map(move |frames| {
+        // cuts after the first 16 frames (the tiny model's min_frames) make a timeline
+        let cuts = prop::option::of(prop::collection::btree_set(16..frames.max(17), 0..4));
         let kfs = prop::collection::btree_set(0..frames, 0..4).prop_flat_map(|set| {
             let frames: Vec<usize> = set.into_iter().collect();
             prop::collection::vec(body_pose(), frames.len()).prop_map(move |poses| {
@@ -313,12 +342,40 @@ fn valid_request() -> impl Strategy<Value = Value> {
             prop::option::of(1i64..=8),
             prop::option::of(formats),
             prop::option::of(any::<bool>()),
+            cuts,
         )
             .prop_map(
-                move |(text, kfs, stages, steps, guidance, seed, samples, formats, foot_lock)| {
+                move |(
+                    text,
+                    kfs,
+                    stages,
+                    steps,
+                    guidance,
+                    seed,
+                    samples,
+                    formats,
+                    foot_lock,
+                    cuts,
+                )| {
                     let mut o = Map::new();
-                    o.insert("text".into(), json!(text));
-                    o.insert("frames".into(), json!(frames));
+                    match cuts {
+                        None => {
+                            o.insert("text".into(), json!(text));
+                            o.insert("frames".into(), json!(frames));
+                        }
+                        Some(cuts) => {
+                            let ends = cuts.into_iter().filter(|&c| c < frames).chain([frames]);
+                            let mut start = 0;
+                            let segments: Vec<Value> = ends
+                                .map(|end| {
+                                    let seg = json!({"text": text, "frames": end - start});
+                                    start = end;
+                                    seg
+                                })
+                                .collect();
+                            o.insert("timeline".into(), Value::Array(segments));
+                        }
+                    }
                     o.insert("keyframes".into(), Value::Array(kfs));
                     for (k, v) in [
                         ("stages", stages.map(Value::from)),
@@ -342,9 +399,10 @@ fn valid_request() -> impl Strategy<Value = Value> {
 /// A valid request with one thing changed: a field's value replaced by any value, a
 /// field removed, or a key added.
 fn one_field_off() -> impl Strategy<Value = Value> {
-    const KEYS: [&str; 11] = [
+    const KEYS: [&str; 12] = [
         "text",
         "frames",
+        "timeline",
         "keyframes",
         "stages",
         "steps",
@@ -389,6 +447,11 @@ fn proto_request() -> impl Strategy<Value = proto::GenerateRequest> {
             0..4,
         ),
         prop::option::of(any::<bool>()),
+        prop::collection::vec(
+            (text(), prop_oneof![0u32..300, any::<u32>()])
+                .prop_map(|(text, frames)| proto::Segment { text, frames }),
+            0..4,
+        ),
     )
         .prop_map(
             |(
@@ -402,6 +465,7 @@ fn proto_request() -> impl Strategy<Value = proto::GenerateRequest> {
                 samples,
                 formats,
                 foot_lock,
+                timeline,
             )| {
                 proto::GenerateRequest {
                     text,
@@ -414,6 +478,7 @@ fn proto_request() -> impl Strategy<Value = proto::GenerateRequest> {
                     samples,
                     formats,
                     foot_lock,
+                    timeline,
                 }
             },
         )
@@ -423,8 +488,17 @@ fn proto_request() -> impl Strategy<Value = proto::GenerateRequest> {
 fn as_proto(doc: &Value) -> proto::GenerateRequest {
     let u32_of = |k: &str| doc.get(k).and_then(Value::as_u64).map(|v| v as u32);
     proto::GenerateRequest {
-        text: doc["text"].as_str().unwrap().to_string(),
-        frames: doc["frames"].as_u64().unwrap() as u32,
+        text: doc["text"].as_str().unwrap_or_default().to_string(),
+        frames: u32_of("frames").unwrap_or(0),
+        timeline: doc["timeline"]
+            .as_array()
+            .into_iter()
+            .flatten()
+            .map(|s| proto::Segment {
+                text: s["text"].as_str().unwrap().to_string(),
+                frames: s["frames"].as_u64().unwrap() as u32,
+            })
+            .collect(),
         keyframes: doc["keyframes"]
             .as_array()
             .unwrap()

@@ -86,9 +86,11 @@ async fn stream_sends_each_stage_then_the_unary_result() {
                 updates.push(update);
             }
             Event::Done(response) => done = Some(response),
+            Event::Window(w) => panic!("a request of one window has no window events: {w:?}"),
         }
     }
     let done = done.expect("a final message");
+    assert_eq!(done.windows.len(), 1, "one window");
 
     for sample in 0..2u32 {
         let mine: Vec<&proto::StageUpdate> =

@@ -180,25 +180,7 @@ fn sse_request(addrs: &Addrs, body: &Value) -> reqwest::RequestBuilder {
 
 /// Reads a whole SSE body into (event, data) pairs.
 async fn events(response: reqwest::Response) -> Vec<(String, Value)> {
-    let text = response.text().await.expect("SSE body");
-    let mut out = Vec::new();
-    for block in text.split("\n\n") {
-        let mut name = String::from("message");
-        let mut data = String::new();
-        for line in block.lines() {
-            if let Some(v) = line.strip_prefix("event:") {
-                name = v.trim().to_owned();
-            } else if let Some(v) = line.strip_prefix("data:") {
-                data.push_str(v.trim_start());
-            }
-        }
-        if !data.is_empty() {
-            let value =
-                serde_json::from_str(&data).unwrap_or_else(|e| panic!("bad data ({e}): {data}"));
-            out.push((name, value));
-        }
-    }
-    out
+    common::sse_events(&response.text().await.expect("SSE body"))
 }
 
 #[tokio::test(flavor = "multi_thread")]
@@ -283,7 +265,10 @@ async fn model_info_summarises_the_manifest() {
     assert_eq!(info["model_id"], "pmg-tiny-random");
     assert_eq!(info["motion"]["fps"], 20.0);
     assert_eq!(info["motion"]["joints"], 22);
-    assert_eq!(info["limits"]["frames"], json!({"min": 16, "max": 196}));
+    assert_eq!(info["limits"]["frames"], json!({"min": 16, "max": 2400}));
+    assert_eq!(info["limits"]["window_frames"], 196);
+    assert_eq!(info["limits"]["context_frames"], 20);
+    assert_eq!(info["limits"]["segments"], json!({"min": 1, "max": 64}));
     assert_eq!(info["limits"]["max_tokens"], 32);
     assert_eq!(info["limits"]["stages"], json!({"min": 1, "max": 8}));
     assert_eq!(info["defaults"]["stages"], 3);
@@ -359,7 +344,7 @@ async fn openapi_documents_what_the_server_accepts() {
     let req = &schemas["GenerateRequest"];
     assert_eq!(req["additionalProperties"], false);
     assert_eq!(req["properties"]["frames"]["minimum"], 16);
-    assert_eq!(req["properties"]["frames"]["maximum"], 196);
+    assert_eq!(req["properties"]["frames"]["maximum"], 2400);
 
     // A request using every documented property is accepted ...
     let mut full = request(30);
@@ -367,8 +352,11 @@ async fn openapi_documents_what_the_server_accepts() {
     full["samples"] = json!(1);
     full["formats"] = json!(["joints", "features", "rotations", "bvh", "glb", "glb_bones"]);
     full["foot_lock"] = json!(false);
+    // (`timeline` replaces `text`: it is sent below)
     let documented: Vec<&String> = req["properties"].as_object().unwrap().keys().collect();
-    let sent: Vec<&String> = full.as_object().unwrap().keys().collect();
+    let mut sent: Vec<&String> = full.as_object().unwrap().keys().collect();
+    let timeline = "timeline".to_string();
+    sent.push(&timeline);
     let (mut d, mut s) = (documented.clone(), sent.clone());
     d.sort();
     s.sort();
@@ -385,8 +373,20 @@ async fn openapi_documents_what_the_server_accepts() {
     for key in schemas["Sample"]["properties"].as_object().unwrap().keys() {
         assert!(body["samples"][0].get(key).is_some(), "sample has {key}");
     }
-    // ... and the required properties are required.
-    for key in req["required"].as_array().unwrap() {
+    // ... and so is one with a timeline in place of the text
+    let mut with_timeline = full.clone();
+    let o = with_timeline.as_object_mut().unwrap();
+    o.remove("text");
+    o.insert(
+        "timeline".into(),
+        json!([{"text": "walk", "frames": 20}, {"text": "wave", "frames": 10}]),
+    );
+    let (status, _, body) = generate(addrs, &with_timeline).await;
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(body["windows"].as_array().unwrap().len(), 2);
+    // ... and the required properties are required (text and frames, without a timeline).
+    assert_eq!(req["anyOf"][1]["required"], json!(["timeline"]));
+    for key in req["anyOf"][0]["required"].as_array().unwrap() {
         let mut missing = full.clone();
         missing
             .as_object_mut()

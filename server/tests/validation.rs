@@ -93,13 +93,71 @@ async fn text_must_fit_the_token_limit() {
 #[tokio::test(flavor = "multi_thread")]
 async fn frames_below_min_frames() {
     let body = json!({"text": "walk", "frames": 15});
-    refused(body, "frames", "frames must be in 16..=196").await;
+    refused(body, "frames", "frames must be in 16..=2400").await;
 }
 
 #[tokio::test(flavor = "multi_thread")]
-async fn frames_above_max_frames() {
-    let body = json!({"text": "walk", "frames": 197});
-    refused(body, "frames", "frames must be in 16..=196").await;
+async fn frames_above_the_timeline_limit() {
+    let body = json!({"text": "walk", "frames": 2401});
+    refused(body, "frames", "frames must be in 16..=2400").await;
+}
+
+// timelines
+
+#[tokio::test(flavor = "multi_thread")]
+async fn timeline_rules() {
+    let seg = |text: &str, frames: i64| json!({"text": text, "frames": frames});
+    refused(json!({"timeline": []}), "timeline", "1..=64 segments").await;
+    refused(
+        json!({"timeline": [seg("walk", 10), seg("run", 50)]}),
+        "timeline[0].frames",
+        "must be in 16..=2400",
+    )
+    .await;
+    refused(
+        json!({"timeline": [seg("walk", 50), seg("run", 0)]}),
+        "timeline[1].frames",
+        "must be in 1..=2400",
+    )
+    .await;
+    refused(
+        json!({"timeline": [seg("walk", 50), seg(" ", 20)]}),
+        "timeline[1].text",
+        "must not be empty",
+    )
+    .await;
+    refused(
+        json!({"timeline": [seg("walk", 2000), seg("run", 401)]}),
+        "timeline",
+        "add up to 2401",
+    )
+    .await;
+    refused(
+        json!({"text": "walk", "timeline": [seg("walk", 50)]}),
+        "text",
+        "not both",
+    )
+    .await;
+    refused(
+        json!({"frames": 51, "timeline": [seg("walk", 50)]}),
+        "frames",
+        "sum of the timeline's frames (50)",
+    )
+    .await;
+    refused(
+        json!({"timeline": [seg("walk", 50), seg("run", 10)], "keyframes": [{"frame": 60, "joints": pose()}]}),
+        "keyframes[0].frame",
+        "must be in 0..60",
+    )
+    .await;
+    refused_raw(
+        json!({"timeline": [{"text": "walk"}]}),
+        StatusCode::UNPROCESSABLE_ENTITY,
+        "schema_mismatch",
+        Some("timeline[0].frames"),
+        "missing field `frames`",
+    )
+    .await;
 }
 
 // keyframes
@@ -424,7 +482,27 @@ fn grpc_request(keyframe: Vec<f32>) -> proto::GenerateRequest {
 async fn grpc_frames_rule() {
     let mut req = grpc_request(flat_pose());
     req.frames = 0;
-    grpc_refused(req, "frames", "frames must be in 16..=196").await;
+    grpc_refused(req, "frames", "frames must be in 16..=2400").await;
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn grpc_timeline_rules() {
+    let mut req = grpc_request(flat_pose());
+    req.text = String::new();
+    req.frames = 0;
+    req.timeline = vec![
+        proto::Segment {
+            text: "walk".into(),
+            frames: 50,
+        },
+        proto::Segment {
+            text: String::new(),
+            frames: 20,
+        },
+    ];
+    grpc_refused(req.clone(), "timeline[1].text", "must not be empty").await;
+    req.text = "walk".into();
+    grpc_refused(req, "text", "not both").await;
 }
 
 #[tokio::test(flavor = "multi_thread")]

@@ -7,7 +7,7 @@ use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
 use super::types::sample_file;
-use super::validate::{GenerateBody, KeyframeBody, JOINTS};
+use super::validate::{GenerateBody, KeyframeBody, SegmentBody, JOINTS};
 use super::AppState;
 use crate::request::{GenerateResult, Pose, StageUpdate};
 use futures::Stream;
@@ -128,6 +128,17 @@ impl MotionGenerator for GrpcApi {
                             event: Some(Event::Stage(stage_proto(update))),
                         });
                     }
+                    Ok(Progress::Window(update)) => {
+                        yield Ok(proto::GenerateStreamResponse {
+                            event: Some(Event::Window(proto::WindowUpdate {
+                                sample: update.sample as u32,
+                                window: update.window as u32,
+                                windows: update.windows as u32,
+                                frames: indices(&update.frames),
+                                joints: flat(&update.joints),
+                            })),
+                        });
+                    }
                     Ok(Progress::Done(result)) => {
                         match response_proto(result, &job) {
                             Ok(done) => {
@@ -243,9 +254,22 @@ pub fn body_from_proto(request: proto::GenerateRequest) -> Result<GenerateBody, 
             })
         })
         .collect::<Result<Vec<_>, _>>()?;
+    // proto3 cannot tell an empty string or 0 from an absent field: with a timeline
+    // they mean absent, without one they are checked (and refused) as sent.
+    let timeline = !request.timeline.is_empty();
     Ok(GenerateBody {
-        text: request.text,
-        frames: i64::from(request.frames),
+        text: (!timeline || !request.text.is_empty()).then_some(request.text),
+        frames: (!timeline || request.frames != 0).then_some(i64::from(request.frames)),
+        timeline: timeline.then(|| {
+            request
+                .timeline
+                .into_iter()
+                .map(|s| SegmentBody {
+                    text: s.text,
+                    frames: i64::from(s.frames),
+                })
+                .collect()
+        }),
         keyframes: Some(keyframes),
         stages: request.stages.map(i64::from),
         steps: request.steps.map(i64::from),
@@ -263,7 +287,7 @@ fn flat(poses: &[Pose]) -> Vec<f32> {
 }
 
 fn indices(frames: &[usize]) -> Vec<u32> {
-    // Frame indices are below max_frames, far inside u32.
+    // Frame indices are below the timeline limit, far inside u32.
     frames.iter().map(|&f| f as u32).collect()
 }
 
@@ -272,6 +296,8 @@ fn stage_proto(update: StageUpdate) -> proto::StageUpdate {
         sample: update.sample as u32,
         stage: update.stage as u32,
         stages: update.stages as u32,
+        window: update.window as u32,
+        windows: update.windows as u32,
         frames: indices(&update.frames),
         joints: flat(&update.joints),
     }
@@ -355,6 +381,16 @@ pub fn response_proto(
             stage_ms: t.stage_ms,
             total_ms: t.total_ms,
         }),
+        windows: job
+            .windows
+            .iter()
+            .map(|w| proto::Window {
+                segment: w.segment as u32,
+                start: w.start as u32,
+                context: w.context as u32,
+                frames: w.frames as u32,
+            })
+            .collect(),
     })
 }
 

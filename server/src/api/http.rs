@@ -11,7 +11,7 @@ use super::auth;
 use super::error::ApiError;
 use super::observe::{request_id, RequestObserver};
 use super::pipeline::{self, Deadline, Progress, Submitted};
-use super::types::{sample_file, GenerateResponse, StageEvent};
+use super::types::{sample_file, GenerateResponse, StageEvent, WindowEvent};
 use super::validate;
 use super::AppState;
 use crate::metrics::METRICS;
@@ -168,9 +168,15 @@ async fn generate(
             Ok(result) => {
                 let answer = match file {
                     Some(format) => file_response(&result, format, job.fps),
-                    None => GenerateResponse::new(result, job.fps, job.frames, &job.formats)
-                        .map(|r| Json(r).into_response())
-                        .map_err(ApiError::internal),
+                    None => GenerateResponse::new(
+                        result,
+                        job.fps,
+                        job.frames,
+                        &job.windows,
+                        &job.formats,
+                    )
+                    .map(|r| Json(r).into_response())
+                    .map_err(ApiError::internal),
                 };
                 match answer {
                     Ok(response) => {
@@ -341,16 +347,18 @@ fn wants_event_stream(headers: &HeaderMap) -> bool {
         .any(|v| v.to_ascii_lowercase().contains("text/event-stream"))
 }
 
-/// `event: stage` per stage of each sample, then `event: done` with the same
-/// body the JSON response has, or `event: error` with the error body.
+/// `event: stage` per stage of each sample (and, for a timeline, `event: window` as
+/// each window is final), then `event: done` with the same body the JSON response
+/// has, or `event: error` with the error body.
 fn event_stream(mut job: Submitted, mut observer: RequestObserver) -> Response {
     let span = observer.span().clone();
     let events = async_stream::stream! {
         loop {
             match job.next().instrument(span.clone()).await {
                 Ok(Progress::Stage(update)) => yield Ok(json_event("stage", &StageEvent::from(update))),
+                Ok(Progress::Window(update)) => yield Ok(json_event("window", &WindowEvent::from(update))),
                 Ok(Progress::Done(result)) => {
-                    match GenerateResponse::new(result, job.fps, job.frames, &job.formats) {
+                    match GenerateResponse::new(result, job.fps, job.frames, &job.windows, &job.formats) {
                         Ok(response) => {
                             observer.succeed();
                             yield Ok(json_event("done", &response));

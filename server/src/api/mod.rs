@@ -375,7 +375,11 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "foot_lock": validate::DEFAULT_FOOT_LOCK,
         },
         "limits": {
-            "frames": {"min": m.motion.min_frames, "max": m.motion.max_frames},
+            "frames": {"min": m.motion.min_frames, "max": validate::MAX_TIMELINE_FRAMES},
+            // longer requests, and those with several segments, run in windows of this
+            "window_frames": m.motion.max_frames,
+            "context_frames": crate::timeline::context_frames(m.motion.fps, m.motion.max_frames),
+            "segments": {"min": 1, "max": validate::MAX_SEGMENTS},
             "max_tokens": m.text_encoder.max_tokens,
             "stages": {"min": STAGES.start(), "max": STAGES.end()},
             "steps": {"min": STEPS.start(), "max": STEPS.end()},

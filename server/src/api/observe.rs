@@ -27,6 +27,7 @@ impl RequestObserver {
             request_id,
             text_len = Empty,
             frames = Empty,
+            segments = Empty,
             keyframes = Empty,
             samples = Empty,
             outcome = Empty,
@@ -45,8 +46,15 @@ impl RequestObserver {
 
     /// Records the shape of a parsed request on the span.
     pub fn describe(&self, body: &GenerateBody) {
-        self.span.record("text_len", body.text.chars().count());
-        self.span.record("frames", body.frames);
+        let texts = body.text.iter().map(String::as_str);
+        let segments = body.timeline.iter().flatten().map(|s| s.text.as_str());
+        let text_len: usize = texts.chain(segments).map(|t| t.chars().count()).sum();
+        self.span.record("text_len", text_len);
+        let segment_frames = body.timeline.iter().flatten().map(|s| s.frames).sum();
+        self.span
+            .record("frames", body.frames.unwrap_or(segment_frames));
+        self.span
+            .record("segments", body.timeline.as_ref().map_or(1, Vec::len));
         self.span
             .record("keyframes", body.keyframes.as_ref().map_or(0, Vec::len));
         self.span.record("samples", body.samples.unwrap_or(1));

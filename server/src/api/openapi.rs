@@ -5,7 +5,7 @@
 use super::error::ERROR_KINDS;
 use super::validate::{
     DEFAULT_FOOT_LOCK, FILE_FORMATS, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE,
-    MAX_JOINT_SPREAD, SAMPLES, STAGES, STEPS,
+    MAX_JOINT_SPREAD, MAX_SEGMENTS, MAX_TIMELINE_FRAMES, SAMPLES, STAGES, STEPS,
 };
 use super::ApiConfig;
 use crate::bundle::Bundle;
@@ -47,7 +47,8 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     "summary": "Generate motion",
                     "description": "Generates `samples` motions. With `Accept: text/event-stream` the answer is a \
                         stream of Server-Sent Events: one `stage` event (data: StageEvent) per stage of each \
-                        sample as it finishes, then one `done` event (data: GenerateResponse, the same as the \
+                        sample as it finishes (and, for a motion of several windows, one `window` event, data: \
+                        WindowEvent, per window and sample as it is final), then one `done` event (data: GenerateResponse, the same as the \
                         JSON answer), or an `error` event (data: Error) if generation fails after the stream \
                         started. Errors found before generation starts are plain HTTP errors in both modes. \
                         With `?format=bvh|glb|glb_bones`, or `Accept: application/x-bvh` or `model/gltf-binary`, \
@@ -72,7 +73,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                             "content": {
                                 "application/json": {"schema": {"$ref": "#/components/schemas/GenerateResponse"}},
                                 "text/event-stream": {
-                                    "schema": {"type": "string", "description": "SSE: `event: stage` (StageEvent) repeated, then `event: done` (GenerateResponse) or `event: error` (Error)."}
+                                    "schema": {"type": "string", "description": "SSE: `event: stage` (StageEvent) repeated, with `event: window` (WindowEvent) after each window of a motion of several windows, then `event: done` (GenerateResponse) or `event: error` (Error)."}
                                 },
                                 "application/x-bvh": {
                                     "schema": {"type": "string", "description": "The BVH file of the only sample (`format=bvh`)."}
@@ -163,20 +164,27 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
     schemas.insert("GenerateRequest".into(), json!({
                 "type": "object",
                 "additionalProperties": false,
-                "required": ["text", "frames"],
+                "description": "Either `text` and `frames` (one text for the whole motion) or `timeline` (segments, each with its own text and frames).",
+                "anyOf": [{"required": ["text", "frames"]}, {"required": ["timeline"]}],
+                "not": {"required": ["text", "timeline"]},
                 "properties": {
                     "text": {
                         "type": "string", "minLength": 1,
-                        "description": format!("Prompt. Must not be empty after trimming whitespace, and must be at most {max_tokens} tokens of the model's tokenizer (special tokens included); longer texts are refused with the token count, never truncated.")
+                        "description": format!("Prompt for the whole motion. Must not be empty after trimming whitespace, and must be at most {max_tokens} tokens of the model's tokenizer (special tokens included); longer texts are refused with the token count, never truncated.")
                     },
                     "frames": {
-                        "type": "integer", "minimum": min_frames, "maximum": max_frames,
-                        "description": format!("Motion length in frames ({} fps).", m.motion.fps)
+                        "type": "integer", "minimum": min_frames, "maximum": MAX_TIMELINE_FRAMES,
+                        "description": format!("Motion length in frames ({} fps). More than the model's window ({max_frames}) run in windows, each conditioned on the end of the one before (docs/contract.md section 9). With `timeline`, leave it out or give the sum of its frames.", m.motion.fps)
+                    },
+                    "timeline": {
+                        "type": "array", "minItems": 1, "maxItems": MAX_SEGMENTS,
+                        "items": {"$ref": "#/components/schemas/Segment"},
+                        "description": format!("Instead of `text`: segments in time order, each with its own text and frames. The first has at least {min_frames} frames; all together at most {MAX_TIMELINE_FRAMES}. The text changes at each segment boundary; a segment's first window takes the end of the one before as given frames.")
                     },
                     "keyframes": {
-                        "type": ["array", "null"], "maxItems": max_frames,
+                        "type": ["array", "null"], "maxItems": MAX_TIMELINE_FRAMES,
                         "items": {"$ref": "#/components/schemas/Keyframe"},
-                        "description": "Poses the motion must pass through. Frames must be unique."
+                        "description": "Poses the motion must pass through, anywhere on the whole motion. Frames must be unique."
                     },
                     "stages": {
                         "type": ["integer", "null"], "minimum": STAGES.start(), "maximum": STAGES.end(), "default": d.stages,
@@ -239,15 +247,44 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
             "description": format!("{JOINTS} joints x (x, y, z), metres, world space.")
         }),
     );
+    schemas.insert("Segment".into(), json!({
+                "type": "object", "additionalProperties": false, "required": ["text", "frames"],
+                "properties": {
+                    "text": {"type": "string", "minLength": 1, "description": format!("This segment's prompt (the same rules as `text`: at most {max_tokens} tokens).")},
+                    "frames": {"type": "integer", "minimum": 1, "maximum": MAX_TIMELINE_FRAMES}
+                }
+            }));
+    schemas.insert("Window".into(), json!({
+                "type": "object", "required": ["segment", "start", "context", "frames"],
+                "description": "One window of the motion: frames start..start+frames, of which the first `context` were given from the windows before and the rest generated.",
+                "properties": {
+                    "segment": {"type": "integer", "minimum": 0, "description": "0-based segment whose text the window has."},
+                    "start": {"type": "integer", "minimum": 0},
+                    "context": {"type": "integer", "minimum": 0},
+                    "frames": {"type": "integer", "minimum": 1}
+                }
+            }));
+    schemas.insert("WindowEvent".into(), json!({
+                "type": "object", "required": ["sample", "window", "windows", "frames", "joints"],
+                "description": "Data of an SSE `window` event (requests of several windows only): the final frames one window of one sample added to the motion.",
+                "properties": {
+                    "sample": {"type": "integer", "minimum": 0},
+                    "window": {"type": "integer", "minimum": 1},
+                    "windows": {"type": "integer", "minimum": 1},
+                    "frames": {"type": "array", "items": {"type": "integer", "minimum": 0}},
+                    "joints": {"type": "array", "items": {"$ref": "#/components/schemas/Pose"}, "description": "One pose per entry of `frames`."}
+                }
+            }));
     schemas.insert("GenerateResponse".into(), json!({
                 "type": "object",
-                "required": ["model_id", "fps", "frames", "seed", "samples", "timings"],
+                "required": ["model_id", "fps", "frames", "seed", "samples", "windows", "timings"],
                 "properties": {
                     "model_id": {"type": "string"},
                     "fps": {"type": "number"},
                     "frames": {"type": "integer"},
                     "seed": {"type": "integer", "format": "uint64", "description": "The seed used; sample i used seed + i."},
                     "samples": {"type": "array", "items": {"$ref": "#/components/schemas/Sample"}},
+                    "windows": {"type": "array", "items": {"$ref": "#/components/schemas/Window"}, "description": "How the motion was generated: one window unless it is longer than the model's or has several segments."},
                     "timings": {"$ref": "#/components/schemas/Timings"}
                 }
             }));
@@ -310,17 +347,19 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                 "properties": {
                     "queue_ms": {"type": "number"},
                     "text_ms": {"type": "number"},
-                    "stage_ms": {"type": "array", "items": {"type": "number"}, "description": "Per stage, summed over samples."},
+                    "stage_ms": {"type": "array", "items": {"type": "number"}, "description": "Wall time of each stage (the samples step together); for a motion of several windows, summed over its windows."},
                     "total_ms": {"type": "number"}
                 }
             }));
     schemas.insert("StageEvent".into(), json!({
-                "type": "object", "required": ["sample", "stage", "stages", "frames", "joints"],
-                "description": "Data of an SSE `stage` event: the frames one stage of one sample produced.",
+                "type": "object", "required": ["sample", "stage", "stages", "window", "windows", "frames", "joints"],
+                "description": "Data of an SSE `stage` event: the frames one stage of one sample produced (in one window of the motion).",
                 "properties": {
                     "sample": {"type": "integer", "minimum": 0},
                     "stage": {"type": "integer", "minimum": 1},
                     "stages": {"type": "integer", "minimum": 1},
+                    "window": {"type": "integer", "minimum": 1},
+                    "windows": {"type": "integer", "minimum": 1},
                     "frames": {"type": "array", "items": {"type": "integer", "minimum": 0}},
                     "joints": {"type": "array", "items": {"$ref": "#/components/schemas/Pose"}, "description": "One pose per entry of `frames`."}
                 }

@@ -1,26 +1,61 @@
 //! The transport-independent request path: validate and tokenize, queue the
 //! job on the engine, then read its events until `Done`, a failure, or the
-//! deadline. HTTP, gRPC and the CLI all go through here.
+//! deadline. A request longer than one window runs its windows here, one after
+//! another (`timeline` lays them out). HTTP, gRPC and the CLI all go through here.
 
 use super::error::ApiError;
-use super::validate::{self, Formats, GenerateBody, Limits};
+use super::validate::{self, Formats, GenerateBody, Limits, Validated};
 use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
-use crate::request::{GenerateResult, JobEvent, StageUpdate};
+use crate::request::{
+    GenerateRequest, GenerateResult, JobEvent, Segment, StageUpdate, Timings, WindowUpdate,
+};
+use crate::timeline::{self, Window};
+use std::collections::VecDeque;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 use tokio::sync::mpsc;
 use tokio::time::Instant;
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::{StreamExt, StreamMap};
 
-/// A queued job and what its response needs besides the engine's result.
+/// A queued request and what its response needs besides the engine's result.
 pub struct Submitted {
-    pub events: mpsc::Receiver<JobEvent>,
+    run: Run,
     pub formats: Formats,
+    /// The whole motion's frames.
     pub frames: usize,
     pub fps: f64,
+    /// How the motion is generated (one window for a request that fits the model).
+    pub windows: Vec<Window>,
     pub deadline: Deadline,
     engine: EngineHandle,
-    _accepted: Accepted,
+    _accepted: Option<Accepted>,
+}
+
+/// One engine job, or a timeline's windows one after another.
+enum Run {
+    Single(mpsc::Receiver<JobEvent>),
+    Timeline(Box<TimelineRun>),
+}
+
+/// The state of a timeline between two calls of [`Submitted::next`]: the running
+/// window's jobs (one per sample, which batch with each other and with other requests'
+/// jobs), and what the windows before it made.
+struct TimelineRun {
+    request: GenerateRequest,
+    segments: Vec<Segment>,
+    windows: Vec<Window>,
+    /// 0-based index of the running window.
+    current: usize,
+    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
+    /// Per sample, the running window's result once it is done.
+    results: Vec<Option<GenerateResult>>,
+    assembly: Vec<timeline::Assembly>,
+    /// Events ready to hand out (the window events, then `Done`).
+    ready: VecDeque<Progress>,
+    timings: Timings,
+    started: std::time::Instant,
 }
 
 /// Counts one accepted request in the server's in-flight count while it lives.
@@ -61,7 +96,27 @@ impl Deadline {
 /// What a job reports next.
 pub enum Progress {
     Stage(StageUpdate),
+    /// A window of a timeline is final (only for requests of more than one window).
+    Window(WindowUpdate),
     Done(GenerateResult),
+}
+
+fn failed(message: &str) -> ApiError {
+    ApiError::internal(format!("generation failed: {message}"))
+}
+
+/// Why a job's channel closed without its result: its deadline passed (the engine
+/// noticed first), or a shutdown ran out of drain time.
+fn dropped(engine: &EngineHandle, deadline: Deadline) -> ApiError {
+    if Instant::now() >= deadline.at {
+        ApiError::DeadlineExceeded {
+            after: deadline.budget,
+        }
+    } else if engine.is_shutting_down() {
+        ApiError::ShuttingDown
+    } else {
+        ApiError::internal("the engine stopped before the job finished")
+    }
 }
 
 /// Validates `body` against the engine's bundle and queues it.
@@ -86,57 +141,217 @@ pub async fn submit(
     .await
     .map_err(|e| ApiError::internal(format!("validation task failed: {e}")))??;
 
-    let formats = validated.formats;
-    let frames = validated.request.frames;
+    start(engine, validated, deadline, Some(accepted))
+}
+
+/// Queues a validated request: one engine job when it fits one window, else its first
+/// window's jobs (the later windows follow from [`Submitted::next`]).
+pub fn start(
+    engine: &EngineHandle,
+    validated: Validated,
+    deadline: Deadline,
+    accepted: Option<Accepted>,
+) -> Result<Submitted, ApiError> {
+    let Validated {
+        request,
+        segments,
+        windows,
+        formats,
+    } = validated;
+    let frames = request.frames;
     let options = SubmitOptions {
-        noise: None,
         // the engine drops the job itself once the deadline has passed
         deadline: Some(deadline.at.into_std()),
+        ..SubmitOptions::default()
     };
-    let events = engine
-        .submit_with_options(validated.request, options)
-        .map_err(|e| match e {
-            SubmitError::QueueFull => ApiError::Overloaded,
-            SubmitError::ShuttingDown => ApiError::ShuttingDown,
-            // The engine's own guard; validation should have caught it first.
-            SubmitError::Invalid(message) => ApiError::Invalid {
-                field: None,
-                message,
-            },
-        })?;
+    let run = if windows.len() == 1 {
+        Run::Single(
+            engine
+                .submit_with_options(request, options)
+                .map_err(submit_error)?,
+        )
+    } else {
+        let samples = request.samples;
+        let mut run = TimelineRun {
+            request,
+            segments,
+            windows: windows.clone(),
+            current: 0,
+            jobs: StreamMap::new(),
+            results: vec![None; samples],
+            assembly: vec![timeline::Assembly::default(); samples],
+            ready: VecDeque::new(),
+            timings: Timings::default(),
+            started: std::time::Instant::now(),
+        };
+        run.submit_window(engine, options)?;
+        Run::Timeline(Box::new(run))
+    };
     Ok(Submitted {
-        events,
+        run,
         formats,
         frames,
         fps: engine.bundle().manifest.motion.fps,
+        windows,
         deadline,
         engine: engine.clone(),
         _accepted: accepted,
     })
 }
 
-impl Submitted {
-    /// The job's next event. Dropping `self` instead cancels the job.
-    pub async fn next(&mut self) -> Result<Progress, ApiError> {
-        match tokio::time::timeout_at(self.deadline.at, self.events.recv()).await {
-            Err(_) => Err(ApiError::DeadlineExceeded {
-                after: self.deadline.budget,
-            }),
-            Ok(Some(JobEvent::Stage(update))) => Ok(Progress::Stage(update)),
-            Ok(Some(JobEvent::Done(result))) => Ok(Progress::Done(result)),
-            Ok(Some(JobEvent::Failed(message))) => {
-                Err(ApiError::internal(format!("generation failed: {message}")))
-            }
-            // The engine dropped the job: its deadline passed (the engine noticed
-            // first), or a shutdown ran out of drain time.
-            Ok(None) if Instant::now() >= self.deadline.at => Err(ApiError::DeadlineExceeded {
-                after: self.deadline.budget,
-            }),
-            Ok(None) if self.engine.is_shutting_down() => Err(ApiError::ShuttingDown),
-            Ok(None) => Err(ApiError::internal(
-                "the engine stopped before the job finished",
-            )),
+fn submit_error(e: SubmitError) -> ApiError {
+    match e {
+        SubmitError::QueueFull => ApiError::Overloaded,
+        SubmitError::ShuttingDown => ApiError::ShuttingDown,
+        // The engine's own guard; validation should have caught it first.
+        SubmitError::Invalid(message) => ApiError::Invalid {
+            field: None,
+            message,
+        },
+    }
+}
+
+impl TimelineRun {
+    /// Queues the current window's jobs, one per sample, all or none. The first
+    /// window is admitted like any request (a full queue is a 429); the later ones
+    /// belong to a request already admitted, so they skip the queue's capacity.
+    fn submit_window(
+        &mut self,
+        engine: &EngineHandle,
+        options: SubmitOptions,
+    ) -> Result<(), ApiError> {
+        let w = self.current;
+        let requests = (0..self.request.samples)
+            .map(|s| {
+                timeline::window_request(
+                    &self.request,
+                    &self.segments,
+                    &self.windows,
+                    w,
+                    s,
+                    &self.assembly[s].joints,
+                )
+            })
+            .collect();
+        let options = SubmitOptions {
+            continuation: w > 0,
+            ..options
+        };
+        let receivers = engine.submit_all(requests, options).map_err(submit_error)?;
+        for (s, rx) in receivers.into_iter().enumerate() {
+            self.jobs.insert(s, ReceiverStream::new(rx));
         }
+        self.results.iter_mut().for_each(|r| *r = None);
+        Ok(())
+    }
+
+    /// Adds the finished window to each sample's motion and makes its events; queues
+    /// the next window, or makes the final result after the last.
+    fn window_done(&mut self, engine: &EngineHandle, deadline: Deadline) -> Result<(), ApiError> {
+        let win = self.windows[self.current];
+        let windows = self.windows.len();
+        let results: Vec<GenerateResult> =
+            self.results.iter_mut().filter_map(Option::take).collect();
+        timeline::add_timings(&mut self.timings, &results.iter().collect::<Vec<_>>());
+        let model_id = results
+            .first()
+            .map(|r| r.model_id.clone())
+            .unwrap_or_default();
+        for (s, mut result) in results.into_iter().enumerate() {
+            let part = result.samples.remove(0);
+            self.assembly[s].append(&win, part);
+            self.ready.push_back(Progress::Window(WindowUpdate {
+                sample: s,
+                window: self.current + 1,
+                windows,
+                frames: (win.first_new()..win.end()).collect(),
+                joints: self.assembly[s].joints[win.first_new()..].to_vec(),
+            }));
+        }
+        if self.current + 1 < windows {
+            self.current += 1;
+            let options = SubmitOptions {
+                deadline: Some(deadline.at.into_std()),
+                ..SubmitOptions::default()
+            };
+            return self.submit_window(engine, options);
+        }
+        let mut timings = std::mem::take(&mut self.timings);
+        timings.total_ms = self.started.elapsed().as_secs_f64() * 1000.0;
+        let samples = std::mem::take(&mut self.assembly)
+            .into_iter()
+            .map(|a| a.finish(&self.request.keyframes))
+            .collect();
+        self.ready.push_back(Progress::Done(GenerateResult {
+            samples,
+            seed: self.request.seed,
+            model_id,
+            timings,
+        }));
+        Ok(())
+    }
+}
+
+impl Submitted {
+    /// The request's next event. Dropping `self` instead cancels its jobs.
+    pub async fn next(&mut self) -> Result<Progress, ApiError> {
+        let at = self.deadline.at;
+        let run = match &mut self.run {
+            Run::Single(events) => {
+                return match tokio::time::timeout_at(at, events.recv()).await {
+                    Err(_) => Err(self.expired()),
+                    Ok(Some(JobEvent::Stage(update))) => Ok(Progress::Stage(update)),
+                    Ok(Some(JobEvent::Done(result))) => Ok(Progress::Done(result)),
+                    Ok(Some(JobEvent::Failed(message))) => Err(failed(&message)),
+                    Ok(None) => Err(self.dropped()),
+                };
+            }
+            Run::Timeline(run) => run,
+        };
+        loop {
+            if let Some(progress) = run.ready.pop_front() {
+                return Ok(progress);
+            }
+            if run.results.iter().all(Option::is_some) {
+                run.window_done(&self.engine, self.deadline)?;
+                continue;
+            }
+            let event = tokio::time::timeout_at(at, run.jobs.next()).await.ok();
+            let (sample, event) = match event {
+                None => {
+                    return Err(ApiError::DeadlineExceeded {
+                        after: self.deadline.budget,
+                    })
+                }
+                // every job's channel closed before its result: the engine dropped one
+                Some(None) => return Err(dropped(&self.engine, self.deadline)),
+                Some(Some(pair)) => pair,
+            };
+            match event {
+                JobEvent::Stage(update) => {
+                    let win = run.windows[run.current];
+                    return Ok(Progress::Stage(StageUpdate {
+                        sample,
+                        window: run.current + 1,
+                        windows: run.windows.len(),
+                        frames: update.frames.iter().map(|f| f + win.start).collect(),
+                        ..update
+                    }));
+                }
+                JobEvent::Done(result) => run.results[sample] = Some(result),
+                JobEvent::Failed(message) => return Err(failed(&message)),
+            }
+        }
+    }
+
+    fn expired(&self) -> ApiError {
+        ApiError::DeadlineExceeded {
+            after: self.deadline.budget,
+        }
+    }
+
+    fn dropped(&self) -> ApiError {
+        dropped(&self.engine, self.deadline)
     }
 
     /// Waits for the final result, skipping the stage updates.

@@ -3,7 +3,8 @@
 
 use super::validate::Formats;
 use crate::export::{bvh, glb};
-use crate::request::{GenerateResult, Pose, Rotations, SampleResult, StageUpdate};
+use crate::request::{GenerateResult, Pose, Rotations, SampleResult, StageUpdate, WindowUpdate};
+use crate::timeline::Window;
 use base64::Engine as _;
 use serde::Serialize;
 
@@ -15,6 +16,9 @@ pub struct GenerateResponse {
     /// The seed used; sample i was drawn with `seed + i`.
     pub seed: u64,
     pub samples: Vec<SampleResponse>,
+    /// How the motion was generated: one window for a request that fits the model,
+    /// else the timeline's windows in order (docs/contract.md section 9).
+    pub windows: Vec<Window>,
     pub timings: TimingsResponse,
 }
 
@@ -69,8 +73,32 @@ pub struct StageEvent {
     pub sample: usize,
     pub stage: usize,
     pub stages: usize,
+    pub window: usize,
+    pub windows: usize,
     pub frames: Vec<usize>,
     pub joints: Vec<Pose>,
+}
+
+/// The data of an SSE `window` event: a timeline window's final frames.
+#[derive(Debug, Clone, Serialize)]
+pub struct WindowEvent {
+    pub sample: usize,
+    pub window: usize,
+    pub windows: usize,
+    pub frames: Vec<usize>,
+    pub joints: Vec<Pose>,
+}
+
+impl From<WindowUpdate> for WindowEvent {
+    fn from(u: WindowUpdate) -> WindowEvent {
+        WindowEvent {
+            sample: u.sample,
+            window: u.window,
+            windows: u.windows,
+            frames: u.frames,
+            joints: u.joints,
+        }
+    }
 }
 
 impl From<StageUpdate> for StageEvent {
@@ -79,6 +107,8 @@ impl From<StageUpdate> for StageEvent {
             sample: u.sample,
             stage: u.stage,
             stages: u.stages,
+            window: u.window,
+            windows: u.windows,
             frames: u.frames,
             joints: u.joints,
         }
@@ -106,6 +136,7 @@ impl GenerateResponse {
         result: GenerateResult,
         fps: f64,
         frames: usize,
+        windows: &[Window],
         formats: &Formats,
     ) -> Result<GenerateResponse, String> {
         let b64 = |bytes: Vec<u8>| base64::engine::general_purpose::STANDARD.encode(bytes);
@@ -154,6 +185,7 @@ impl GenerateResponse {
             frames,
             seed: result.seed,
             samples,
+            windows: windows.to_vec(),
             timings: TimingsResponse {
                 queue_ms: t.queue_ms,
                 text_ms: t.text_ms,

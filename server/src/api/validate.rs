@@ -8,7 +8,8 @@
 use super::error::ApiError;
 use crate::bundle::{Bundle, TokenizeError};
 use crate::motion;
-use crate::request::{GenerateRequest, Keyframe, Pose};
+use crate::request::{GenerateRequest, Keyframe, Pose, Segment};
+use crate::timeline;
 use serde::Deserialize;
 use std::ops::RangeInclusive;
 
@@ -32,6 +33,11 @@ pub const FORMATS: [&str; 6] = ["joints", "features", "rotations", "bvh", "glb",
 pub const FILE_FORMATS: [&str; 3] = ["bvh", "glb", "glb_bones"];
 /// Whether the feet are locked when a request does not say (`foot_lock`).
 pub const DEFAULT_FOOT_LOCK: bool = true;
+/// Longest motion a request may ask for, frames (120 s at 20 fps): the windows of a
+/// timeline run one after another, so its cost grows with its length.
+pub const MAX_TIMELINE_FRAMES: usize = 2400;
+/// Segments of one timeline at most.
+pub const MAX_SEGMENTS: usize = 64;
 
 /// The request as sent. Integers are signed and wide so that out-of-range
 /// values (a negative frame, say) get the range rule's message instead of a
@@ -39,8 +45,15 @@ pub const DEFAULT_FOOT_LOCK: bool = true;
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct GenerateBody {
-    pub text: String,
-    pub frames: i64,
+    /// One text for the whole motion; or `timeline` instead.
+    #[serde(default)]
+    pub text: Option<String>,
+    /// The whole motion's length; with `timeline`, the sum of its frames (or absent).
+    #[serde(default)]
+    pub frames: Option<i64>,
+    /// Segments in time order, each with its own text and frames.
+    #[serde(default)]
+    pub timeline: Option<Vec<SegmentBody>>,
     #[serde(default)]
     pub keyframes: Option<Vec<KeyframeBody>>,
     #[serde(default)]
@@ -63,6 +76,13 @@ pub struct GenerateBody {
 
 #[derive(Debug, Clone, Default, Deserialize)]
 #[serde(deny_unknown_fields)]
+pub struct SegmentBody {
+    pub text: String,
+    pub frames: i64,
+}
+
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
 pub struct KeyframeBody {
     pub frame: i64,
     /// Rows of coordinates; the shape is checked by `validate` so that a
@@ -74,7 +94,10 @@ pub struct KeyframeBody {
 #[derive(Debug, Clone, PartialEq)]
 pub struct Limits {
     pub min_frames: usize,
+    /// The model's window: longer requests run in windows (`timeline`).
     pub max_frames: usize,
+    /// Context frames each later window takes from the motion before it.
+    pub context_frames: usize,
     pub max_tokens: usize,
     pub default_stages: usize,
     pub default_steps: usize,
@@ -87,6 +110,7 @@ impl Limits {
         Limits {
             min_frames: m.motion.min_frames,
             max_frames: m.motion.max_frames,
+            context_frames: timeline::context_frames(m.motion.fps, m.motion.max_frames),
             max_tokens: m.text_encoder.max_tokens,
             default_stages: m.defaults.stages,
             default_steps: m.defaults.steps,
@@ -107,7 +131,7 @@ pub enum TextError {
 
 /// The tokenizer `validate` needs, from a bundle. The bundle refuses long texts
 /// itself; its error carries the count, which the message reports.
-pub fn bundle_tokenizer(bundle: &Bundle) -> impl FnOnce(&str) -> Result<Vec<i64>, TextError> + '_ {
+pub fn bundle_tokenizer(bundle: &Bundle) -> impl FnMut(&str) -> Result<Vec<i64>, TextError> + '_ {
     move |text| {
         bundle.tokenize(text).map_err(|e| match e {
             TokenizeError::TooLong { tokens, .. } => TextError::TooLong { tokens },
@@ -119,7 +143,14 @@ pub fn bundle_tokenizer(bundle: &Bundle) -> impl FnOnce(&str) -> Result<Vec<i64>
 /// A request that passed every rule.
 #[derive(Debug, Clone)]
 pub struct Validated {
+    /// The whole request: `frames` is the whole motion's (it may exceed the model's
+    /// `max_frames`), `text` the first segment's, keyframes anywhere on the motion.
     pub request: GenerateRequest,
+    /// The texts in time order (one, holding `text` and `frames`, without a timeline).
+    pub segments: Vec<Segment>,
+    /// How the motion is generated: one window unless it is longer than the model's
+    /// or has several segments.
+    pub windows: Vec<timeline::Window>,
     /// What the client asked for (the engine always computes joints).
     pub formats: Formats,
 }
@@ -220,50 +251,24 @@ fn backticked(text: &str) -> Option<&str> {
 
 /// Checks every rule, tokenizes the text, and builds the engine's request.
 /// A missing seed becomes a random one, reported back in the response.
-pub fn validate<T>(body: GenerateBody, limits: &Limits, tokenize: T) -> Result<Validated, ApiError>
+pub fn validate<T>(
+    body: GenerateBody,
+    limits: &Limits,
+    mut tokenize: T,
+) -> Result<Validated, ApiError>
 where
-    T: FnOnce(&str) -> Result<Vec<i64>, TextError>,
+    T: FnMut(&str) -> Result<Vec<i64>, TextError>,
 {
-    let text = body.text.trim();
-    if text.is_empty() {
+    let segments = segments(&body, limits, &mut tokenize)?;
+    let frames: usize = segments.iter().map(|s| s.frames).sum();
+    if frames > MAX_TIMELINE_FRAMES {
         return Err(ApiError::invalid(
-            "text",
-            "text must not be empty (after trimming whitespace)",
-        ));
-    }
-    let too_long = |tokens: usize| {
-        ApiError::invalid(
-            "text",
+            "timeline",
             format!(
-                "text is {tokens} tokens long (special tokens included); the text encoder takes at most {} (max_tokens), and texts are never truncated",
-                limits.max_tokens
-            ),
-        )
-    };
-    let token_ids = match tokenize(text) {
-        Ok(ids) if ids.len() > limits.max_tokens => return Err(too_long(ids.len())),
-        Ok(ids) => ids,
-        Err(TextError::TooLong { tokens }) => return Err(too_long(tokens)),
-        Err(TextError::Other(e)) => {
-            return Err(ApiError::invalid(
-                "text",
-                format!("text could not be tokenized: {e}"),
-            ))
-        }
-    };
-
-    let frame_range = limits.min_frames as i64..=limits.max_frames as i64;
-    if !frame_range.contains(&body.frames) {
-        return Err(ApiError::invalid(
-            "frames",
-            format!(
-                "frames must be in {}..={} (the model's min_frames..=max_frames), got {}",
-                limits.min_frames, limits.max_frames, body.frames
+                "the timeline's frames add up to {frames}; a request may have at most {MAX_TIMELINE_FRAMES} frames"
             ),
         ));
     }
-    let frames = body.frames as usize;
-
     let keyframes = keyframes(body.keyframes.unwrap_or_default(), frames)?;
 
     let stages = in_range("stages", body.stages, STAGES, limits.default_stages)?;
@@ -285,10 +290,21 @@ where
     };
     let formats = formats(body.formats)?;
 
+    let shape = timeline::Shape {
+        min_frames: limits.min_frames,
+        max_frames: limits.max_frames,
+        context: limits.context_frames,
+    };
+    let key_frames: Vec<usize> = keyframes.iter().map(|k| k.frame).collect();
+    let lengths: Vec<usize> = segments.iter().map(|s| s.frames).collect();
+    // the segment rules above are the layout's own, so this cannot fail; say so if it does
+    let windows = timeline::lay_out(&lengths, &key_frames, shape)
+        .map_err(|e| ApiError::invalid("timeline", e.to_string()))?;
+
     Ok(Validated {
         request: GenerateRequest {
-            text: text.to_owned(),
-            token_ids,
+            text: segments[0].text.clone(),
+            token_ids: segments[0].token_ids.clone(),
             frames,
             keyframes,
             stages,
@@ -301,8 +317,143 @@ where
             want_rotations: formats.rotations || formats.bvh || formats.glb || formats.glb_bones,
             foot_lock: body.foot_lock.unwrap_or(DEFAULT_FOOT_LOCK),
         },
+        segments,
+        windows,
         formats,
     })
+}
+
+/// The texts and lengths of a request: `text` and `frames`, or `timeline`.
+fn segments<T>(
+    body: &GenerateBody,
+    limits: &Limits,
+    tokenize: &mut T,
+) -> Result<Vec<Segment>, ApiError>
+where
+    T: FnMut(&str) -> Result<Vec<i64>, TextError>,
+{
+    let max = MAX_TIMELINE_FRAMES;
+    let Some(timeline) = &body.timeline else {
+        let Some(text) = &body.text else {
+            return Err(ApiError::Schema {
+                field: Some("text".into()),
+                message: "missing field `text` (give text and frames, or timeline)".into(),
+            });
+        };
+        let Some(frames) = body.frames else {
+            return Err(ApiError::Schema {
+                field: Some("frames".into()),
+                message: "missing field `frames`".into(),
+            });
+        };
+        let token_ids = text_tokens("text", text, limits, tokenize)?;
+        if !(limits.min_frames as i64..=max as i64).contains(&frames) {
+            return Err(ApiError::invalid(
+                "frames",
+                format!(
+                    "frames must be in {}..={max} (the model's min_frames, and at most {max}; \
+                     more than the model's max_frames {} run in windows), got {frames}",
+                    limits.min_frames, limits.max_frames
+                ),
+            ));
+        }
+        return Ok(vec![Segment {
+            text: text.trim().to_owned(),
+            token_ids,
+            frames: frames as usize,
+        }]);
+    };
+    if body.text.is_some() {
+        return Err(ApiError::invalid(
+            "text",
+            "give either text (one text for the whole motion) or timeline, not both",
+        ));
+    }
+    if timeline.is_empty() || timeline.len() > MAX_SEGMENTS {
+        return Err(ApiError::invalid(
+            "timeline",
+            format!(
+                "timeline must have 1..={MAX_SEGMENTS} segments, got {}",
+                timeline.len()
+            ),
+        ));
+    }
+    let mut out = Vec::with_capacity(timeline.len());
+    let mut total: i64 = 0;
+    for (i, seg) in timeline.iter().enumerate() {
+        let at = format!("timeline[{i}]");
+        let token_ids = text_tokens(&format!("{at}.text"), &seg.text, limits, tokenize)?;
+        // the first window has no earlier frames to fill it up to the model's minimum
+        let min = if i == 0 { limits.min_frames } else { 1 };
+        if !(min as i64..=max as i64).contains(&seg.frames) {
+            let why = if i == 0 {
+                "the model's min_frames"
+            } else {
+                "a later segment's window takes earlier frames as context"
+            };
+            return Err(ApiError::invalid(
+                format!("{at}.frames"),
+                format!(
+                    "{at}.frames must be in {min}..={max} ({why}), got {}",
+                    seg.frames
+                ),
+            ));
+        }
+        total += seg.frames;
+        out.push(Segment {
+            text: seg.text.trim().to_owned(),
+            token_ids,
+            frames: seg.frames as usize,
+        });
+    }
+    if let Some(frames) = body.frames {
+        if frames != total {
+            return Err(ApiError::invalid(
+                "frames",
+                format!(
+                    "frames must equal the sum of the timeline's frames ({total}) or be left out, got {frames}"
+                ),
+            ));
+        }
+    }
+    Ok(out)
+}
+
+/// The token ids of a text (`field` names it in errors).
+fn text_tokens<T>(
+    field: &str,
+    text: &str,
+    limits: &Limits,
+    tokenize: &mut T,
+) -> Result<Vec<i64>, ApiError>
+where
+    T: FnMut(&str) -> Result<Vec<i64>, TextError>,
+{
+    let text = text.trim();
+    if text.is_empty() {
+        return Err(ApiError::invalid(
+            field,
+            format!("{field} must not be empty (after trimming whitespace)"),
+        ));
+    }
+    let too_long = |tokens: usize| {
+        ApiError::invalid(
+            field,
+            format!(
+                "{field} is {tokens} tokens long (special tokens included); the text encoder takes at most {} (max_tokens), and texts are never truncated",
+                limits.max_tokens
+            ),
+        )
+    };
+    match tokenize(text) {
+        Ok(ids) if ids.len() > limits.max_tokens => Err(too_long(ids.len())),
+        Ok(ids) => Ok(ids),
+        Err(TextError::TooLong { tokens }) => Err(too_long(tokens)),
+        Err(TextError::Other(e)) => Err(ApiError::invalid(
+            field,
+            format!("{field} could not be tokenized: {e}"),
+        )),
+    }
 }
 
 fn in_range(
@@ -534,6 +685,7 @@ mod tests {
         Limits {
             min_frames: 40,
             max_frames: 196,
+            context_frames: 20,
             max_tokens: 8,
             default_stages: 3,
             default_steps: 10,
@@ -554,8 +706,8 @@ mod tests {
 
     fn body() -> GenerateBody {
         GenerateBody {
-            text: "a person walks".into(),
-            frames: 60,
+            text: Some("a person walks".into()),
+            frames: Some(60),
             ..Default::default()
         }
     }
@@ -617,7 +769,7 @@ mod tests {
     fn text_rules() {
         rejects(
             GenerateBody {
-                text: "  \n".into(),
+                text: Some("  \n".into()),
                 ..body()
             },
             "text",
@@ -625,7 +777,7 @@ mod tests {
         );
         rejects(
             GenerateBody {
-                text: "one two three four five six seven".into(),
+                text: Some("one two three four five six seven".into()),
                 ..body()
             },
             "text",
@@ -641,38 +793,158 @@ mod tests {
     fn frames_rule() {
         rejects(
             GenerateBody {
-                frames: 39,
+                frames: Some(39),
                 ..body()
             },
             "frames",
-            "frames must be in 40..=196",
+            "frames must be in 40..=2400",
         );
         rejects(
             GenerateBody {
-                frames: 197,
+                frames: Some(2401),
                 ..body()
             },
             "frames",
-            "got 197",
+            "got 2401",
         );
         rejects(
             GenerateBody {
-                frames: -1,
+                frames: Some(-1),
                 ..body()
             },
             "frames",
-            "40..=196",
+            "40..=2400",
         );
-        assert!(check(GenerateBody {
-            frames: 40,
+        for frames in [40, 196] {
+            let v = check(GenerateBody {
+                frames: Some(frames),
+                ..body()
+            })
+            .unwrap();
+            assert_eq!(v.windows.len(), 1);
+        }
+        // longer than the model's window: several windows, one segment
+        let v = check(GenerateBody {
+            frames: Some(2400),
             ..body()
         })
-        .is_ok());
-        assert!(check(GenerateBody {
-            frames: 196,
+        .unwrap();
+        assert_eq!((v.request.frames, v.segments.len()), (2400, 1));
+        assert!(v.windows.len() > 1);
+        let missing = check(GenerateBody {
+            frames: None,
             ..body()
         })
-        .is_ok());
+        .unwrap_err();
+        assert_eq!(
+            (missing.kind(), missing.field()),
+            ("schema_mismatch", Some("frames"))
+        );
+    }
+
+    fn segment(text: &str, frames: i64) -> SegmentBody {
+        SegmentBody {
+            text: text.into(),
+            frames,
+        }
+    }
+
+    fn timeline(segments: Vec<SegmentBody>) -> GenerateBody {
+        GenerateBody {
+            text: None,
+            frames: None,
+            timeline: Some(segments),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn timeline_rules() {
+        let v = check(timeline(vec![
+            segment(" walk ", 100),
+            segment("wave", 3),
+            segment("run", 700),
+        ]))
+        .unwrap();
+        assert_eq!(v.request.frames, 803);
+        assert_eq!(
+            v.segments
+                .iter()
+                .map(|s| s.text.as_str())
+                .collect::<Vec<_>>(),
+            ["walk", "wave", "run"]
+        );
+        assert_eq!((v.request.text.as_str(), v.segments[1].frames), ("walk", 3));
+        assert!(v.windows.iter().all(|w| w.frames <= 196 && w.frames >= 40));
+        let with_frames = GenerateBody {
+            frames: Some(803),
+            ..timeline(vec![
+                segment("walk", 100),
+                segment("wave", 3),
+                segment("run", 700),
+            ])
+        };
+        assert!(check(with_frames).is_ok());
+
+        rejects(timeline(vec![]), "timeline", "1..=64 segments");
+        rejects(
+            timeline(vec![segment("walk", 10)]),
+            "timeline[0].frames",
+            "40..=2400",
+        );
+        rejects(
+            timeline(vec![segment("walk", 100), segment("run", 0)]),
+            "timeline[1].frames",
+            "1..=2400",
+        );
+        rejects(
+            timeline(vec![segment("walk", 100), segment("  ", 50)]),
+            "timeline[1].text",
+            "must not be empty",
+        );
+        rejects(
+            timeline(vec![
+                segment("walk", 100),
+                segment("one two three four five six seven", 50),
+            ]),
+            "timeline[1].text",
+            "9 tokens long",
+        );
+        rejects(
+            timeline(vec![segment("walk", 2000), segment("run", 401)]),
+            "timeline",
+            "add up to 2401",
+        );
+        rejects(
+            GenerateBody {
+                frames: Some(99),
+                ..timeline(vec![segment("walk", 100)])
+            },
+            "frames",
+            "sum of the timeline's frames (100)",
+        );
+        rejects(
+            GenerateBody {
+                text: Some("walk".into()),
+                ..timeline(vec![segment("walk", 100)])
+            },
+            "text",
+            "not both",
+        );
+        let missing = check(GenerateBody::default()).unwrap_err();
+        assert_eq!(
+            (missing.kind(), missing.field()),
+            ("schema_mismatch", Some("text"))
+        );
+        // keyframes anywhere on the whole timeline
+        let mut b = timeline(vec![segment("walk", 100), segment("run", 700)]);
+        b.keyframes = Some(vec![KeyframeBody {
+            frame: 799,
+            joints: standing(),
+        }]);
+        assert!(check(b.clone()).is_ok());
+        b.keyframes.as_mut().unwrap()[0].frame = 800;
+        rejects(b, "keyframes[0].frame", "must be in 0..800");
     }
 
     #[test]
@@ -874,7 +1146,17 @@ mod tests {
             assert_eq!(err.field(), field, "{err:?}");
             assert!(err.to_string().contains(rule), "{err}");
         };
-        schema(r#"{"frames": 60}"#, Some("text"), "missing field `text`");
+        // text and frames are optional in the schema (a timeline replaces them), so
+        // validation names the missing one, with the same kind
+        let missing = check(parse_json(br#"{"frames": 60}"#).unwrap()).unwrap_err();
+        assert_eq!(
+            (missing.kind(), missing.field()),
+            ("schema_mismatch", Some("text"))
+        );
+        assert!(
+            missing.to_string().contains("missing field `text`"),
+            "{missing}"
+        );
         schema(
             r#"{"text": "a", "frames": 60, "colour": 1}"#,
             Some("colour"),

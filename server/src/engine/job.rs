@@ -629,6 +629,8 @@ impl Job {
                 sample: si,
                 stage: k,
                 stages: n_stages,
+                window: 1,
+                windows: 1,
                 frames: frames.clone(),
                 joints,
             }));

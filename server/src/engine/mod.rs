@@ -141,6 +141,10 @@ pub struct SubmitOptions {
     /// When the request gives up: a job still queued or running then is dropped
     /// at its next step (its receiver sees the channel close).
     pub deadline: Option<Instant>,
+    /// The job continues a request already admitted (a later window of a timeline):
+    /// it is queued even when the queue is at capacity, so an admitted request is not
+    /// refused halfway. Each such request has at most its samples' jobs queued.
+    pub continuation: bool,
 }
 
 /// What one engine has done so far (its own counts; the Prometheus metrics are
@@ -631,9 +635,35 @@ impl EngineHandle {
         req: GenerateRequest,
         opts: SubmitOptions,
     ) -> Result<mpsc::Receiver<JobEvent>, SubmitError> {
+        let force = opts.continuation;
         let (job, rx) = self.make_job(req, opts)?;
-        self.enqueue(vec![(None, job)], false)?;
+        self.enqueue(vec![(None, job)], force)?;
         Ok(rx)
+    }
+
+    /// Queue several jobs, all or none, with the same options (a timeline window's
+    /// samples); receivers in the order of `reqs`.
+    pub fn submit_all(
+        &self,
+        reqs: Vec<GenerateRequest>,
+        opts: SubmitOptions,
+    ) -> Result<Vec<mpsc::Receiver<JobEvent>>, SubmitError> {
+        let force = opts.continuation;
+        let mut jobs = Vec::with_capacity(reqs.len());
+        let mut receivers = Vec::with_capacity(reqs.len());
+        for req in reqs {
+            let (job, rx) = self.make_job(
+                req,
+                SubmitOptions {
+                    noise: opts.noise.clone(),
+                    ..opts
+                },
+            )?;
+            jobs.push((None, job));
+            receivers.push(rx);
+        }
+        self.enqueue(jobs, force)?;
+        Ok(receivers)
     }
 
     fn make_job(

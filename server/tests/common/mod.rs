@@ -17,7 +17,7 @@ use pmg_server::bundle::{Bundle, LoadOptions};
 use pmg_server::engine::{Engine, EngineConfig, EngineHandle};
 use serde_json::{json, Value};
 use std::net::SocketAddr;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::sync::{Arc, OnceLock};
 use tonic::transport::Channel;
 
@@ -74,14 +74,18 @@ pub fn bundle_dir() -> PathBuf {
 }
 
 pub fn load_bundle() -> Arc<Bundle> {
+    load_bundle_at(&bundle_dir())
+}
+
+/// The bundle at `dir` (the tiny one, or the default model for tests of the motion).
+pub fn load_bundle_at(dir: &Path) -> Arc<Bundle> {
     let options = LoadOptions {
         ort_dylib: Some(ort_dylib()),
         ..LoadOptions::default()
     };
-    let dir = bundle_dir();
     Arc::new(
-        Bundle::load_with(&dir, &options)
-            .unwrap_or_else(|e| panic!("the tiny bundle at {} does not load: {e}", dir.display())),
+        Bundle::load_with(dir, &options)
+            .unwrap_or_else(|e| panic!("the bundle at {} does not load: {e}", dir.display())),
     )
 }
 
@@ -250,6 +254,28 @@ pub async fn generate(
     let json = serde_json::from_str(&text)
         .unwrap_or_else(|e| panic!("response is not JSON ({e}): {text}"));
     (status, headers, json)
+}
+
+/// Parses a whole SSE body into (event, data) pairs.
+pub fn sse_events(text: &str) -> Vec<(String, Value)> {
+    let mut out = Vec::new();
+    for block in text.split("\n\n") {
+        let mut name = String::from("message");
+        let mut data = String::new();
+        for line in block.lines() {
+            if let Some(v) = line.strip_prefix("event:") {
+                name = v.trim().to_owned();
+            } else if let Some(v) = line.strip_prefix("data:") {
+                data.push_str(v.trim_start());
+            }
+        }
+        if !data.is_empty() {
+            let value =
+                serde_json::from_str(&data).unwrap_or_else(|e| panic!("bad data ({e}): {data}"));
+            out.push((name, value));
+        }
+    }
+    out
 }
 
 /// Keyframe poses of the bundle's golden case with three keyframes: real
