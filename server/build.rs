@@ -35,6 +35,8 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         .build_server(true)
         // The client is for the tests and for users of this crate as a library.
         .build_client(true)
+        // prost's codec, with undecodable requests as INVALID_ARGUMENT (src/api/codec.rs)
+        .codec_path("crate::api::codec::Codec")
         .file_descriptor_set_path(out_dir.join("pmg_v1_descriptor.bin"))
         .compile_with_config(config, &[proto], &[proto_root])?;
     Ok(())

@@ -4,8 +4,9 @@
 //! content type; bytes that are not HTTP/2 after the preface; a thousand streams opened
 //! and left hanging. Each gets a non-OK gRPC status, a reset stream or a closed
 //! connection; the server stays up and a well-behaved client is served afterwards and
-//! meanwhile. (What tonic answers a message it cannot frame or decode with is INTERNAL,
-//! 13: its codec's choice, printed by this test; the size limit is OUT_OF_RANGE, 11.)
+//! meanwhile. (A message that frames but does not decode is INVALID_ARGUMENT, 3, from
+//! `api::codec`; one tonic cannot frame is its own INTERNAL, 13; the size limit is
+//! OUT_OF_RANGE, 11. The test prints each.)
 
 mod common;
 
@@ -163,6 +164,13 @@ async fn malformed_grpc_gets_a_status_or_a_reset_and_the_server_serves_on() {
     for (name, ct, body) in cases {
         let got = raw_call(addr, ct, body).await;
         println!("{name}: {got:?}");
+        if name == "not protobuf" || name == "wire type 7" {
+            // a message that frames but does not decode is the client's error
+            assert!(
+                matches!(&got, Outcome::Answered { grpc: Some(code), .. } if code == "3"),
+                "{name}: INVALID_ARGUMENT expected, got {got:?}"
+            );
+        }
         match &got {
             Outcome::Answered { grpc, http } => {
                 let code = grpc.as_deref().unwrap_or("none");

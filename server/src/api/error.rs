@@ -13,9 +13,10 @@ use std::time::Duration;
 pub const RETRY_AFTER_SECS: u64 = 1;
 
 /// Every value of the body's `type`, for the OpenAPI document.
-pub const ERROR_KINDS: [&str; 13] = [
+pub const ERROR_KINDS: [&str; 14] = [
     "invalid_request",
     "malformed_json",
+    "malformed_message",
     "schema_mismatch",
     "payload_too_large",
     "unsupported_media_type",
@@ -40,6 +41,9 @@ pub enum ApiError {
     /// The body is not JSON at all (syntax error, truncated).
     #[error("{message}")]
     MalformedJson { message: String },
+    /// A gRPC request message that is not protobuf (`api::codec`).
+    #[error("{message}")]
+    MalformedMessage { message: String },
     /// Well-formed JSON of the wrong shape: a wrong type, a missing or an
     /// unknown field.
     #[error("{message}")]
@@ -90,6 +94,7 @@ impl ApiError {
         match self {
             ApiError::Invalid { .. } => "invalid_request",
             ApiError::MalformedJson { .. } => "malformed_json",
+            ApiError::MalformedMessage { .. } => "malformed_message",
             ApiError::Schema { .. } => "schema_mismatch",
             ApiError::PayloadTooLarge { .. } => "payload_too_large",
             ApiError::UnsupportedMediaType { .. } => "unsupported_media_type",
@@ -114,7 +119,9 @@ impl ApiError {
 
     pub fn http_status(&self) -> StatusCode {
         match self {
-            ApiError::Invalid { .. } | ApiError::MalformedJson { .. } => StatusCode::BAD_REQUEST,
+            ApiError::Invalid { .. }
+            | ApiError::MalformedJson { .. }
+            | ApiError::MalformedMessage { .. } => StatusCode::BAD_REQUEST,
             ApiError::Schema { .. } => StatusCode::UNPROCESSABLE_ENTITY,
             ApiError::PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             ApiError::UnsupportedMediaType { .. } => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -132,6 +139,7 @@ impl ApiError {
         match self {
             ApiError::Invalid { .. }
             | ApiError::MalformedJson { .. }
+            | ApiError::MalformedMessage { .. }
             | ApiError::Schema { .. }
             | ApiError::UnsupportedMediaType { .. }
             | ApiError::MethodNotAllowed => tonic::Code::InvalidArgument,
@@ -151,6 +159,7 @@ impl ApiError {
         match self {
             ApiError::Invalid { .. }
             | ApiError::MalformedJson { .. }
+            | ApiError::MalformedMessage { .. }
             | ApiError::Schema { .. }
             | ApiError::PayloadTooLarge { .. }
             | ApiError::UnsupportedMediaType { .. }

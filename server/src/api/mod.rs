@@ -10,6 +10,7 @@
 //! engine drops what is left), then closes them and stops the engine.
 
 pub mod auth;
+pub mod codec;
 pub mod error;
 pub mod grpc;
 pub mod http;
