@@ -143,6 +143,10 @@ pub struct ServeArgs {
     /// Do not serve the web studio at `/` (then `/` is a JSON 404).
     #[arg(long, env = "PMG_NO_STUDIO")]
     pub no_studio: bool,
+    /// Longest motion a request may ask for, frames. Longer than the model's window runs
+    /// in windows one after another, so this bounds what one request costs.
+    #[arg(long, env = "PMG_MAX_REQUEST_FRAMES", default_value_t = validate::MAX_TIMELINE_FRAMES)]
+    pub max_request_frames: usize,
 }
 
 #[derive(Debug, Args)]
@@ -358,7 +362,18 @@ pub async fn serve(args: ServeArgs) -> Result<(), CliError> {
         api_key,
         cors_origins: args.cors_origins.clone(),
         studio: !args.no_studio,
+        max_request_frames: args.max_request_frames,
     };
+    let min_frames = bundle.manifest.motion.min_frames;
+    if args.max_request_frames < min_frames {
+        return Err(CliError::Invalid(ApiError::invalid(
+            "max-request-frames",
+            format!(
+                "--max-request-frames must be at least the model's min_frames ({min_frames}), got {}",
+                args.max_request_frames
+            ),
+        )));
+    }
     if config.api_key.is_some() {
         tracing::info!("API key required on /v1/* and pmg.v1.MotionGenerator");
     }

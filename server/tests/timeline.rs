@@ -6,7 +6,8 @@
 //! windows over SSE, meets its keyframes to 1e-4 m, its seams pass the acceleration
 //! check, and the same request over a gRPC stream gives the same motion. On the tiny
 //! bundle: a full queue does not stop an admitted timeline halfway, at most one
-//! window's jobs of it are queued, and a client that leaves stops its windows.
+//! window's jobs of it are queued, a client that leaves stops its windows, and
+//! `max_request_frames` bounds a request's length.
 
 mod common;
 
@@ -334,5 +335,44 @@ async fn an_admitted_timeline_is_not_refused_halfway_and_queues_one_window_at_a_
         "the windows after the client left did not run: {windows_run} admitted"
     );
     assert!(after.cancelled > before.cancelled, "{after:?}");
+    server.stop(Duration::from_secs(10)).await.unwrap();
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_server_bounds_the_frames_of_a_request() {
+    let bundle = common::load_bundle();
+    let config = ApiConfig {
+        max_request_frames: 300,
+        ..ApiConfig::default()
+    };
+    let server = start_server(bundle.clone(), config).await;
+    make_ready(&server, bundle, EngineConfig::default()).await;
+    let addrs = Addrs::of(&server);
+    let info = common::get_json(addrs.url("/v1/model")).await;
+    assert_eq!(info["limits"]["frames"]["max"], 300);
+    let doc = common::get_json(addrs.url("/openapi.json")).await;
+    let req = &doc["components"]["schemas"]["GenerateRequest"];
+    assert_eq!(req["properties"]["frames"]["maximum"], 300);
+
+    let body = |frames: usize| json!({"text": "walk", "frames": frames, "steps": 2});
+    let (status, _, answer) = common::generate(&addrs, &body(300)).await;
+    assert_eq!(status, StatusCode::OK, "{answer}");
+    assert_eq!(answer["windows"].as_array().unwrap().len(), 2);
+    let (status, _, error) = common::generate(&addrs, &body(301)).await;
+    assert_eq!(
+        (status, &error["field"]),
+        (StatusCode::BAD_REQUEST, &json!("frames"))
+    );
+    assert!(
+        error["error"].as_str().unwrap().contains("16..=300"),
+        "{error}"
+    );
+    let over =
+        json!({"timeline": [{"text": "walk", "frames": 200}, {"text": "run", "frames": 101}]});
+    let (status, _, error) = common::generate(&addrs, &over).await;
+    assert_eq!(
+        (status, &error["field"]),
+        (StatusCode::BAD_REQUEST, &json!("timeline"))
+    );
     server.stop(Duration::from_secs(10)).await.unwrap();
 }

@@ -793,12 +793,18 @@ async function generate() {
           received++;
           state.events.push({ event: 'stage', sample: payload.sample, stage: payload.stage, stages: payload.stages, frames: payload.frames.length, at: performance.now() });
           const of = samples > 1 ? ` (sample ${payload.sample + 1}/${samples})` : '';
-          setStatus('streaming', `stage ${payload.stage}/${payload.stages} received${of}: ${payload.frames.length} frames`, {
+          const win = payload.windows > 1 ? `window ${payload.window}/${payload.windows}, ` : '';
+          setStatus('streaming', `${win}stage ${payload.stage}/${payload.stages} received${of}: ${payload.frames.length} frames`, {
             stage: payload.stage,
             stages: payload.stages,
             received,
           });
           updateTrail();
+          showFrame();
+        } else if (event === 'window' && result) {
+          // a window of a long motion is final: its frames as the result will have them
+          const s = result.samples[payload.sample];
+          payload.frames.forEach((f, i) => { s.poses[f] = payload.joints[i]; });
           showFrame();
         } else if (event === 'done') {
           finished = true;

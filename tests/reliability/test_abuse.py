@@ -154,3 +154,58 @@ def test_malformed_exchanges_get_4xx_or_a_closed_connection_and_others_are_serve
     assert still_open == 0, f"{still_open} slow connections outlived the header deadline"
     assert not failed and served[0] > 0, f"well-behaved client: {served[0]} served, failures {failed}"
     assert rss1 - rss0 < 200 * 1024, f"memory grew from {rss0} to {rss1} kB"
+
+
+def test_the_longest_requests_are_served_with_memory_bounded():
+    """Requests at the limits (2,400 frames in 3 segments, 8 samples, keyframes, joints and
+    rotations) from 3 clients at once: every one is served whole, a short request beside
+    them too, and the server's memory stays bounded."""
+    pose = request_body()["keyframes"][0]["joints"]
+    longest = {
+        "timeline": [{"text": "a person walks forward", "frames": 1000},
+                     {"text": "a person waves", "frames": 400},
+                     {"text": "a person runs", "frames": 1000}],
+        "keyframes": [{"frame": f, "joints": pose} for f in (0, 700, 1399, 2000, 2399)],
+        "samples": 8, "steps": 4, "seed": 1, "formats": ["joints", "rotations"],
+    }
+    with Service(log_name="pmg-longest") as svc:
+        rss0 = svc.rss_kb()
+        peak, answers = [rss0], []
+
+        def client():
+            answers.append(svc.post(longest, timeout=300))
+
+        def watch(stop):
+            while not stop.is_set():
+                peak[0] = max(peak[0], svc.rss_kb())
+                time.sleep(0.05)
+
+        stop = threading.Event()
+        w = threading.Thread(target=watch, args=(stop,), daemon=True)
+        w.start()
+        clients = [threading.Thread(target=client) for _ in range(3)]
+        t0 = time.time()
+        for c in clients:
+            c.start()
+        short_status, _ = svc.post(request_body())
+        for c in clients:
+            c.join()
+        seconds = time.time() - t0
+        stop.set()
+        w.join()
+        rss1 = svc.rss_kb()
+    windows = len(answers[0][1].get("windows", []))
+    REPORT["longest"] = {"requests": len(answers), "frames": 2400, "samples": 8, "windows": windows,
+                         "seconds": round(seconds, 1),
+                         "rss_mb": [round(rss0 / 1024, 1), round(peak[0] / 1024, 1), round(rss1 / 1024, 1)]}
+    assert short_status == 200
+    for status, body in answers:
+        assert status == 200, body
+        assert body["frames"] == 2400 and len(body["samples"]) == 8
+        for s in body["samples"]:
+            assert len(s["joints"]) == 2400 and len(s["rotations"]) == 2400
+            assert all(k["max_joint_error"] <= 1e-4 for k in s["keyframes"]), s["keyframes"]
+    assert windows > 12
+    # 3 responses of 8 x 2,400 frames in flight: a few hundred MB at the peak, no more
+    assert peak[0] - rss0 < 1024 * 1024, f"peak memory {peak[0]} kB from {rss0} kB"
+    assert rss1 - rss0 < 300 * 1024, f"memory stayed at {rss1} kB from {rss0} kB"

@@ -42,7 +42,10 @@ def schemathesis() -> Path:
 
 def test_generated_requests_never_get_a_server_error(tmp_path):
     exe = schemathesis()
-    with Service(log_name="pmg-schemathesis") as svc:
+    # Requests of up to 400 frames (2 to 3 windows): the long path is exercised, while a
+    # generated request at the default limit (2,400 frames x 8 samples) would take most
+    # of the time budget by itself.
+    with Service("--max-request-frames", "400", log_name="pmg-schemathesis") as svc:
         cmd = [str(exe), "run", f"{svc.base}/openapi.json", "--checks", "not_a_server_error",
                "--max-examples", str(EXAMPLES), "--seed", "1", "--workers", "1", "--request-timeout", "120",
                "--phases", "examples,coverage,fuzzing", "--suppress-health-check", "all",

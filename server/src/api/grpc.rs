@@ -201,7 +201,14 @@ impl GrpcApi {
                 .min(self.app.config.request_timeout),
             None => self.app.config.request_timeout,
         };
-        pipeline::submit(engine, body, Deadline::after(budget), self.app.accepted()).await
+        pipeline::submit(
+            engine,
+            body,
+            self.app.config.max_request_frames,
+            Deadline::after(budget),
+            self.app.accepted(),
+        )
+        .await
     }
 }
 

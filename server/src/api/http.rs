@@ -317,7 +317,14 @@ async fn prepare(
     observer.describe(&body);
     let engine = app.engine()?;
     let deadline = Deadline::after(app.config.request_timeout);
-    pipeline::submit(engine, body, deadline, app.accepted()).await
+    pipeline::submit(
+        engine,
+        body,
+        app.config.max_request_frames,
+        deadline,
+        app.accepted(),
+    )
+    .await
 }
 
 fn check_content_type(headers: &HeaderMap) -> Result<(), ApiError> {

@@ -62,6 +62,9 @@ pub struct ApiConfig {
     pub cors_origins: Vec<String>,
     /// Serve the web studio at `/` (`--no-studio` turns it off).
     pub studio: bool,
+    /// Longest motion a request may ask for, frames (longer than the model's window
+    /// runs in windows, so this bounds one request's cost).
+    pub max_request_frames: usize,
 }
 
 impl Default for ApiConfig {
@@ -76,6 +79,7 @@ impl Default for ApiConfig {
             api_key: None,
             cors_origins: Vec::new(),
             studio: true,
+            max_request_frames: validate::MAX_TIMELINE_FRAMES,
         }
     }
 }
@@ -376,7 +380,7 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "foot_lock": validate::DEFAULT_FOOT_LOCK,
         },
         "limits": {
-            "frames": {"min": m.motion.min_frames, "max": validate::MAX_TIMELINE_FRAMES},
+            "frames": {"min": m.motion.min_frames, "max": config.max_request_frames},
             // longer requests, and those with several segments, run in windows of this
             "window_frames": m.motion.max_frames,
             "context_frames": crate::timeline::context_frames(m.motion.fps, m.motion.max_frames),

@@ -5,7 +5,7 @@
 use super::error::ERROR_KINDS;
 use super::validate::{
     DEFAULT_FOOT_LOCK, FILE_FORMATS, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE,
-    MAX_JOINT_SPREAD, MAX_SEGMENTS, MAX_TIMELINE_FRAMES, SAMPLES, STAGES, STEPS,
+    MAX_JOINT_SPREAD, MAX_SEGMENTS, SAMPLES, STAGES, STEPS,
 };
 use super::ApiConfig;
 use crate::bundle::Bundle;
@@ -14,6 +14,7 @@ use serde_json::{json, Value};
 pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
     let m = &bundle.manifest;
     let (min_frames, max_frames) = (m.motion.min_frames, m.motion.max_frames);
+    let max_request = config.max_request_frames;
     let max_tokens = m.text_encoder.max_tokens;
     let feature_dim = m.motion.feature_dim;
     let d = &m.defaults;
@@ -173,16 +174,16 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         "description": format!("Prompt for the whole motion. Must not be empty after trimming whitespace, and must be at most {max_tokens} tokens of the model's tokenizer (special tokens included); longer texts are refused with the token count, never truncated.")
                     },
                     "frames": {
-                        "type": "integer", "minimum": min_frames, "maximum": MAX_TIMELINE_FRAMES,
+                        "type": "integer", "minimum": min_frames, "maximum": max_request,
                         "description": format!("Motion length in frames ({} fps). More than the model's window ({max_frames}) run in windows, each conditioned on the end of the one before (docs/contract.md section 9). With `timeline`, leave it out or give the sum of its frames.", m.motion.fps)
                     },
                     "timeline": {
                         "type": "array", "minItems": 1, "maxItems": MAX_SEGMENTS,
                         "items": {"$ref": "#/components/schemas/Segment"},
-                        "description": format!("Instead of `text`: segments in time order, each with its own text and frames. The first has at least {min_frames} frames; all together at most {MAX_TIMELINE_FRAMES}. The text changes at each segment boundary; a segment's first window takes the end of the one before as given frames.")
+                        "description": format!("Instead of `text`: segments in time order, each with its own text and frames. The first has at least {min_frames} frames; all together at most {max_request}. The text changes at each segment boundary; a segment's first window takes the end of the one before as given frames.")
                     },
                     "keyframes": {
-                        "type": ["array", "null"], "maxItems": MAX_TIMELINE_FRAMES,
+                        "type": ["array", "null"], "maxItems": max_request,
                         "items": {"$ref": "#/components/schemas/Keyframe"},
                         "description": "Poses the motion must pass through, anywhere on the whole motion. Frames must be unique."
                     },
@@ -251,7 +252,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                 "type": "object", "additionalProperties": false, "required": ["text", "frames"],
                 "properties": {
                     "text": {"type": "string", "minLength": 1, "description": format!("This segment's prompt (the same rules as `text`: at most {max_tokens} tokens).")},
-                    "frames": {"type": "integer", "minimum": 1, "maximum": MAX_TIMELINE_FRAMES}
+                    "frames": {"type": "integer", "minimum": 1, "maximum": max_request}
                 }
             }));
     schemas.insert("Window".into(), json!({

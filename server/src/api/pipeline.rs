@@ -125,6 +125,7 @@ fn dropped(engine: &EngineHandle, deadline: Deadline) -> ApiError {
 pub async fn submit(
     engine: &EngineHandle,
     body: GenerateBody,
+    max_request_frames: usize,
     deadline: Deadline,
     accepted: Accepted,
 ) -> Result<Submitted, ApiError> {
@@ -134,7 +135,10 @@ pub async fn submit(
     let validated = tokio::task::spawn_blocking(move || {
         validate::validate(
             body,
-            &Limits::of(&bundle),
+            &Limits {
+                max_request_frames,
+                ..Limits::of(&bundle)
+            },
             validate::bundle_tokenizer(&bundle),
         )
     })

@@ -33,8 +33,9 @@ pub const FORMATS: [&str; 6] = ["joints", "features", "rotations", "bvh", "glb",
 pub const FILE_FORMATS: [&str; 3] = ["bvh", "glb", "glb_bones"];
 /// Whether the feet are locked when a request does not say (`foot_lock`).
 pub const DEFAULT_FOOT_LOCK: bool = true;
-/// Longest motion a request may ask for, frames (120 s at 20 fps): the windows of a
-/// timeline run one after another, so its cost grows with its length.
+/// Longest motion a request may ask for by default, frames (120 s at 20 fps): the
+/// windows of a timeline run one after another, so its cost grows with its length
+/// (`pmg serve --max-request-frames` changes it).
 pub const MAX_TIMELINE_FRAMES: usize = 2400;
 /// Segments of one timeline at most.
 pub const MAX_SEGMENTS: usize = 64;
@@ -98,6 +99,8 @@ pub struct Limits {
     pub max_frames: usize,
     /// Context frames each later window takes from the motion before it.
     pub context_frames: usize,
+    /// Longest motion a request may ask for (the server's `--max-request-frames`).
+    pub max_request_frames: usize,
     pub max_tokens: usize,
     pub default_stages: usize,
     pub default_steps: usize,
@@ -111,6 +114,7 @@ impl Limits {
             min_frames: m.motion.min_frames,
             max_frames: m.motion.max_frames,
             context_frames: timeline::context_frames(m.motion.fps, m.motion.max_frames),
+            max_request_frames: MAX_TIMELINE_FRAMES,
             max_tokens: m.text_encoder.max_tokens,
             default_stages: m.defaults.stages,
             default_steps: m.defaults.steps,
@@ -261,11 +265,12 @@ where
 {
     let segments = segments(&body, limits, &mut tokenize)?;
     let frames: usize = segments.iter().map(|s| s.frames).sum();
-    if frames > MAX_TIMELINE_FRAMES {
+    if frames > limits.max_request_frames {
         return Err(ApiError::invalid(
             "timeline",
             format!(
-                "the timeline's frames add up to {frames}; a request may have at most {MAX_TIMELINE_FRAMES} frames"
+                "the timeline's frames add up to {frames}; a request may have at most {} frames",
+                limits.max_request_frames
             ),
         ));
     }
@@ -332,7 +337,7 @@ fn segments<T>(
 where
     T: FnMut(&str) -> Result<Vec<i64>, TextError>,
 {
-    let max = MAX_TIMELINE_FRAMES;
+    let max = limits.max_request_frames;
     let Some(timeline) = &body.timeline else {
         let Some(text) = &body.text else {
             return Err(ApiError::Schema {
@@ -351,8 +356,8 @@ where
             return Err(ApiError::invalid(
                 "frames",
                 format!(
-                    "frames must be in {}..={max} (the model's min_frames, and at most {max}; \
-                     more than the model's max_frames {} run in windows), got {frames}",
+                    "frames must be in {}..={max} (the model's min_frames, and the server's \
+                     max_request_frames; more than the model's max_frames {} run in windows), got {frames}",
                     limits.min_frames, limits.max_frames
                 ),
             ));
@@ -686,6 +691,7 @@ mod tests {
             min_frames: 40,
             max_frames: 196,
             context_frames: 20,
+            max_request_frames: 2400,
             max_tokens: 8,
             default_stages: 3,
             default_steps: 10,
