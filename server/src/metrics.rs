@@ -37,6 +37,9 @@ pub struct Metrics {
     pub unauthorized: IntCounterVec,
     /// Wall time of the start-up warmup generation.
     pub warmup_seconds: Gauge,
+    /// Windows queued: one per request that fits the model, one per window of a longer
+    /// motion (what a request costs the engine, in requests of one window).
+    pub windows: IntCounter,
 }
 
 fn seconds_buckets() -> Vec<f64> {
@@ -144,8 +147,14 @@ impl Metrics {
             "Duration of the start-up warmup generation",
         )
         .expect("metric");
+        let windows = IntCounter::new(
+            "pmg_windows_total",
+            "Windows queued (one per request of one window, one per window of a longer motion)",
+        )
+        .expect("metric");
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
+            Box::new(windows.clone()),
             Box::new(request_seconds.clone()),
             Box::new(queue_seconds.clone()),
             Box::new(text_encode_seconds.clone()),
@@ -182,6 +191,7 @@ impl Metrics {
             ready,
             unauthorized,
             warmup_seconds,
+            windows,
         }
     }
 

@@ -251,7 +251,7 @@ impl Assembly {
 
 /// Adds one window's timings (the slowest of its samples' jobs) to `total`: queue and
 /// text times add up; `stage_ms[k]` sums stage k+1 over the windows.
-pub fn add_timings(total: &mut Timings, window: &[&GenerateResult]) {
+pub fn add_timings(total: &mut Timings, window: &[GenerateResult]) {
     let max =
         |f: &dyn Fn(&Timings) -> f64| window.iter().map(|r| f(&r.timings)).fold(0.0, f64::max);
     total.queue_ms += max(&|t| t.queue_ms);

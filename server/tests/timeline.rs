@@ -288,18 +288,22 @@ async fn an_admitted_timeline_is_not_refused_halfway_and_queues_one_window_at_a_
         })
     };
     let long = long_timeline(2);
+    let windows_before = pmg_server::metrics::METRICS.windows.get();
     let (a, b) = tokio::join!(
         common::generate(&addrs, &long),
         common::generate(&addrs, &long)
     );
+    let windows_run = pmg_server::metrics::METRICS.windows.get() - windows_before;
     let statuses = [a.0, b.0];
     assert!(
         statuses.contains(&StatusCode::OK),
         "at least one timeline is admitted: {statuses:?}"
     );
+    let mut windows_served = 0;
     for (status, _, body) in [a, b] {
         match status {
             StatusCode::OK => {
+                windows_served += body["windows"].as_array().unwrap().len() as u64;
                 assert_eq!(body["samples"].as_array().unwrap().len(), 2);
                 assert_eq!(motion(&body["samples"][1]["joints"]).len(), FRAMES);
                 // samples differ (each has its own noise in every window)
@@ -310,6 +314,11 @@ async fn an_admitted_timeline_is_not_refused_halfway_and_queues_one_window_at_a_
             other => panic!("{other}: {body}"),
         }
     }
+    // the windows metric counts every window (other tests of this binary may add theirs)
+    assert!(
+        windows_run >= windows_served && windows_served >= 12,
+        "{windows_run} counted, {windows_served} served"
+    );
     watch.abort();
     let most = watch.await.unwrap_or(4);
     assert!(

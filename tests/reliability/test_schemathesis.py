@@ -4,7 +4,7 @@ and invalid, every operation) never get a 5xx (its `not_a_server_error` check).
 Schemathesis lives in its own environment, tests/reliability/.venv (PyPI package
 `schemathesis`, pinned below), made on first use, so that it does not touch models/.venv.
 The number of examples is bounded so that the run stays well under two minutes on the
-tiny bundle; PMG_SCHEMATHESIS_EXAMPLES changes it (200 gives over 1,000 cases).
+tiny bundle; PMG_SCHEMATHESIS_EXAMPLES changes it (1000 gave 1,311 cases in 165 s).
 """
 
 from __future__ import annotations

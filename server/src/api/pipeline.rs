@@ -6,6 +6,7 @@
 use super::error::ApiError;
 use super::validate::{self, Formats, GenerateBody, Limits, Validated};
 use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
+use crate::metrics::METRICS;
 use crate::request::{
     GenerateRequest, GenerateResult, JobEvent, Segment, StageUpdate, Timings, WindowUpdate,
 };
@@ -169,11 +170,11 @@ pub fn start(
         ..SubmitOptions::default()
     };
     let run = if windows.len() == 1 {
-        Run::Single(
-            engine
-                .submit_with_options(request, options)
-                .map_err(submit_error)?,
-        )
+        let events = engine
+            .submit_with_options(request, options)
+            .map_err(submit_error)?;
+        METRICS.windows.inc();
+        Run::Single(events)
     } else {
         let samples = request.samples;
         let mut run = TimelineRun {
@@ -242,6 +243,7 @@ impl TimelineRun {
             ..options
         };
         let receivers = engine.submit_all(requests, options).map_err(submit_error)?;
+        METRICS.windows.inc();
         for (s, rx) in receivers.into_iter().enumerate() {
             self.jobs.insert(s, ReceiverStream::new(rx));
         }
@@ -256,7 +258,7 @@ impl TimelineRun {
         let windows = self.windows.len();
         let results: Vec<GenerateResult> =
             self.results.iter_mut().filter_map(Option::take).collect();
-        timeline::add_timings(&mut self.timings, &results.iter().collect::<Vec<_>>());
+        timeline::add_timings(&mut self.timings, &results);
         let model_id = results
             .first()
             .map(|r| r.model_id.clone())
