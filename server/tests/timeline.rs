@@ -385,3 +385,32 @@ async fn the_server_bounds_the_frames_of_a_request() {
     );
     server.stop(Duration::from_secs(10)).await.unwrap();
 }
+
+#[tokio::test(flavor = "multi_thread")]
+async fn a_shutdown_lets_a_timeline_in_flight_finish() {
+    let bundle = common::load_bundle();
+    let server = start_server(bundle.clone(), ApiConfig::default()).await;
+    let engine = make_ready(&server, bundle, EngineConfig::default()).await;
+    let addrs = Addrs::of(&server);
+    let before = engine.stats().admitted;
+    let long = long_timeline(1);
+    let client = tokio::spawn({
+        let addrs = addrs.clone();
+        async move { common::generate(&addrs, &long).await }
+    });
+    // once its second window runs, the server starts draining
+    eventually(60, "the timeline's second window", || {
+        engine.stats().admitted >= before + 2
+    })
+    .await;
+    let stopping = tokio::spawn(server.stop(Duration::from_secs(60)));
+    let (status, _, body) = client.await.unwrap();
+    assert_eq!(status, StatusCode::OK, "{body}");
+    assert_eq!(motion(&body["samples"][0]["joints"]).len(), FRAMES);
+    assert!(body["windows"].as_array().unwrap().len() >= 11);
+    stopping.await.unwrap().unwrap();
+    assert!(
+        engine.is_finished(),
+        "the workers stopped after the timeline"
+    );
+}

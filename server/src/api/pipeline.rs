@@ -5,7 +5,7 @@
 
 use super::error::ApiError;
 use super::validate::{self, Formats, GenerateBody, Limits, Validated};
-use crate::engine::{EngineHandle, SubmitError, SubmitOptions};
+use crate::engine::{EngineHandle, Hold, SubmitError, SubmitOptions};
 use crate::metrics::METRICS;
 use crate::request::{
     GenerateRequest, GenerateResult, JobEvent, Segment, StageUpdate, Timings, WindowUpdate,
@@ -57,6 +57,8 @@ struct TimelineRun {
     ready: VecDeque<Progress>,
     timings: Timings,
     started: std::time::Instant,
+    /// Keeps the engine's workers through a shutdown until the last window is queued.
+    _hold: Hold,
 }
 
 /// Counts one accepted request in the server's in-flight count while it lives.
@@ -188,6 +190,7 @@ pub fn start(
             ready: VecDeque::new(),
             timings: Timings::default(),
             started: std::time::Instant::now(),
+            _hold: engine.hold(),
         };
         run.submit_window(engine, options)?;
         Run::Timeline(Box::new(run))

@@ -242,10 +242,13 @@ struct InboxState {
     /// balance against; `None` once it has stopped.
     loads: Vec<Option<Vec<Footprint>>>,
     /// No more submissions (shutdown); each worker exits once the queue and its
-    /// running jobs are done.
+    /// running jobs are done, and no request holds the engine.
     closed: bool,
     /// Drop everything and exit now.
     abort: bool,
+    /// Requests that may still queue continuation jobs (a timeline between windows):
+    /// while any does, a shutdown still takes them and the workers wait for them.
+    holds: usize,
 }
 
 impl InboxState {
@@ -280,6 +283,7 @@ impl Inbox {
                 loads: vec![Some(Vec::new()); workers],
                 closed: false,
                 abort: false,
+                holds: 0,
             }),
             wake: Condvar::new(),
         }
@@ -509,7 +513,7 @@ fn next_jobs(
             return Next::Admit(Vec::new());
         }
         guard = match waited {
-            None if st.closed => return Next::Stop,
+            None if st.closed && st.holds == 0 => return Next::Stop,
             None => inbox.wake.wait(guard).unwrap_or_else(|p| p.into_inner()),
             Some(w) => {
                 let left = limits
@@ -671,7 +675,8 @@ impl EngineHandle {
         req: GenerateRequest,
         opts: SubmitOptions,
     ) -> Result<(Job, mpsc::Receiver<JobEvent>), SubmitError> {
-        if self.shared.shutting_down.load(Ordering::SeqCst) {
+        // a continuation is refused later, by `enqueue`, if nothing holds the engine
+        if self.shared.shutting_down.load(Ordering::SeqCst) && !opts.continuation {
             return Err(SubmitError::ShuttingDown);
         }
         let bundle = &self.shared.bundle;
@@ -715,7 +720,8 @@ impl EngineHandle {
     /// one; `force` ignores the capacity.
     fn enqueue(&self, jobs: Vec<(Option<usize>, Job)>, force: bool) -> Result<(), SubmitError> {
         let mut st = self.shared.inbox.lock();
-        if st.closed {
+        // after a shutdown, only the continuations of requests that hold the engine
+        if st.closed && (st.abort || !force || st.holds == 0) {
             return Err(SubmitError::ShuttingDown);
         }
         if !force && st.queued() + jobs.len() > self.shared.config.queue_capacity.max(1) {
@@ -731,6 +737,14 @@ impl EngineHandle {
         drop(st);
         self.shared.inbox.wake.notify_all();
         Ok(())
+    }
+
+    /// Keeps the engine's workers for a request that will queue more jobs (a timeline's
+    /// later windows, as continuations): a shutdown lets it finish, as it lets queued
+    /// and running jobs finish. Dropping the hold releases them.
+    pub fn hold(&self) -> Hold {
+        self.shared.inbox.lock().holds += 1;
+        Hold(self.shared.inbox.clone())
     }
 
     /// Run one generation at the largest batch on every worker before taking
@@ -869,6 +883,17 @@ impl EngineHandle {
         for h in threads {
             let _ = h.join();
         }
+    }
+}
+
+/// A request's hold on the engine ([`EngineHandle::hold`]).
+pub struct Hold(Arc<Inbox>);
+
+impl Drop for Hold {
+    fn drop(&mut self) {
+        self.0.lock().holds -= 1;
+        // a worker waiting for the last hold to go may now stop
+        self.0.wake.notify_all();
     }
 }
 
