@@ -286,6 +286,13 @@ mod tests {
                 413,
                 tonic::Code::ResourceExhausted,
             ),
+            (
+                ApiError::MalformedMessage {
+                    message: "m".into(),
+                },
+                400,
+                tonic::Code::InvalidArgument,
+            ),
         ];
         for (err, http, grpc) in cases.clone() {
             assert_eq!(err.http_status().as_u16(), http, "{err:?}");
