@@ -23,7 +23,8 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   15% up, the lowest foot went from -16 cm with a 10-frame fade to -3 cm held);
 - with no given frame, frame 0 is at the XZ origin with yaw 0 (the training clips'
   start);
-- the root-relative pose (ric) of generated frames is moved by each given frame's
+- the root-relative pose (ric) of generated frames is smoothed over time (``pmg.smooth``:
+  the ric channels jitter from frame to frame), then moved by each given frame's
   mismatch (its pose minus its nearest generated neighbour's), fading out over 0.5 s
   (``anchor_poses``): without it the motion jumps into each keyframe (7.4 cm per frame at
   the given frames against 3.9 in the real takes, at 6,000 steps; 4.4 with it, and the
@@ -31,7 +32,13 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
 
 A given frame's velocity and height dims are not part of what it carries (they are the
 mean after de-normalization), so a given frame uses those of its nearest generated
-neighbour (the next frame first).
+neighbour (the next frame first). Two consecutive given frames (a timeline window's
+context, or a user's) do say how the motion moves: the generated frames next to them
+take that velocity over, fading out over 0.5 s, for the root XZ (``carry_velocity``) and the
+pose (``anchor_poses``). Without it each window of a timeline started from a near
+standstill: in the timeline test (server/tests/timeline.rs) the mean all-joint
+acceleration across a window's first frame was 19.3 m/s^2 against 9.2 inside the
+windows (worst seam 48.8); with it 12.7 against 9.0 (worst 28.5).
 
 ``known`` restricts decoding to the frames obtained so far (a stage event): each maximal
 run of known frames is decoded on its own; with keyframes every run holds one (a frame
@@ -47,11 +54,15 @@ import math
 import numpy as np
 
 from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
+from .smooth import smooth_poses
 
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
 ROOT_HEIGHT = 7
 HEIGHT_SMOOTH = 2  # frames each side of the height channel's moving mean
+#: Frames over which a keyframe's pose mismatch (and a given pair's velocity) fades out
+#: (0.5 s at 20 fps).
+FADE = 10
 
 
 def _wrap(a: float) -> float:
@@ -87,6 +98,7 @@ def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
             w[t], v[t], h[t] = 0.0, 0.0, raw[t, 2]
         else:
             w[t], v[t], h[t] = raw[src, ROOT_ROT_VEL], raw[src, ROOT_LIN_VEL], raw[src, ROOT_HEIGHT]
+    carry_velocity(raw, given, lo, hi, v)
     # the height channel jitters from frame to frame (most of the root's acceleration was
     # vertical): a centred mean over 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
     hs = h.copy()
@@ -94,6 +106,37 @@ def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
         a, b = max(lo, t - HEIGHT_SMOOTH), min(hi, t + HEIGHT_SMOOTH + 1)
         hs[t] = h[a:b].sum() / (b - a)
     return w, v, hs
+
+
+def carry_velocity(raw: np.ndarray, given: np.ndarray, lo: int, hi: int, v: np.ndarray) -> None:
+    """Two consecutive given frames say how the root moves (a timeline window's context
+    does): the generated frames next to them take that over. For a given frame a with a
+    given frame on one side and a generated one on the other, the pair's XZ velocity (in
+    the channels' convention) minus the channel of the first generated step is added to
+    the generated steps going away from a, fading linearly over FADE steps (weight
+    ``1 - k / FADE`` for the k-th step). In place on v. The yaw rate is not carried: a
+    given frame's yaw is its own pose's facing, which moves with the pose from frame to
+    frame (carried, it turned the path: the joint error at 4 given frames went from 7.7
+    to 18.2 cm on the Bandai test takes with a consecutive pair; 7.2 without it)."""
+    for a in range(lo, hi):
+        if not given[a]:
+            continue
+        for side in (1, -1):
+            nb, other = a + side, a - side
+            if not (lo <= nb < hi and not given[nb] and lo <= other < hi and given[other]):
+                continue
+            # the pair's step, from the earlier frame p to the later q (index p)
+            p, q = min(a, other), max(a, other)
+            d = raw[q, [1, 3]] - raw[p, [1, 3]]
+            c, s = math.cos(raw[q, 0]), math.sin(raw[q, 0])
+            pair_v = np.array([d[0] * c + d[1] * s, -d[0] * s + d[1] * c])  # _step inverted
+            first = a if side == 1 else a - 1  # the index of the first generated step
+            dv = pair_v - v[first]
+            for k in range(FADE):
+                t = first + side * k
+                if not (lo <= t < hi) or (side == 1 and k > 0 and given[t]) or (side == -1 and given[t]):
+                    break
+                v[t] += dv * (1.0 - k / FADE)
 
 
 def _step(v: np.ndarray, phi: float) -> np.ndarray:
@@ -173,16 +216,15 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
-#: Frames over which a keyframe's pose mismatch fades out (0.5 s at 20 fps).
-FADE = 10
-
 
 def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     """Root-relative poses [n, 21, 3] (ric) of one run, each generated frame moved by the
     given frames' mismatches so that the motion runs into every keyframe instead of
     jumping to it. The mismatch at a given frame a is its pose minus the nearest
-    generated neighbour's (a+1, else a-1); it is added with weight ``1 - |t - a| / L``
-    (clipped at 0), ``L`` = FADE or, towards a nearer given frame, the distance to it (then
+    generated neighbour's (a+1, else a-1), the pose plus its velocity when the frame on
+    a's other side is given too (consecutive given frames, e.g. a timeline window's
+    context, say how the motion moves: the neighbour continues it); it is added with
+    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = FADE or, towards a nearer given frame, the distance to it (then
     the two weights are linear between them and sum to 1)."""
     n = len(ric)
     out = ric.copy()
@@ -192,7 +234,14 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     err = {}
     for a in anchors:
         nb = a + 1 if a + 1 < n and not given[a + 1] else (a - 1 if a > 0 and not given[a - 1] else None)
-        err[a] = ric[a] - ric[nb] if nb is not None else np.zeros_like(ric[a])
+        if nb is None:
+            err[a] = np.zeros_like(ric[a])
+            continue
+        # a given frame on a's other side gives the motion's velocity: the neighbour
+        # should continue it, not stop at a's pose
+        other = 2 * a - nb
+        carry = ric[a] - ric[other] if 0 <= other < n and given[other] else 0.0
+        err[a] = ric[a] + carry - ric[nb]
     t = np.arange(n, dtype=np.float64)
     corr = np.zeros_like(ric)
     nxt = {a: b for a, b in zip(anchors[:-1], anchors[1:])}
@@ -226,7 +275,7 @@ def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None =
     ric = raw[:, PMG_RIC].reshape(n, NUM_JOINTS - 1, 3)
     ric = ric.copy()
     for lo, hi in runs(known_m):
-        ric[lo:hi] = anchor_poses(ric[lo:hi], given[lo:hi])
+        ric[lo:hi] = anchor_poses(smooth_poses(ric[lo:hi], given[lo:hi]), given[lo:hi])
     body = np.einsum("tji,tik->tjk", ric, rot_y(phi))
     body[..., 0] += root[:, None, 0]
     body[..., 2] += root[:, None, 2]

@@ -78,8 +78,10 @@ GOLDEN_CASES = [
     {"name": "kf1_k3", "text": "a person walks forward", "frames": 32, "keyframes": [20], "stages": 3},
     {"name": "kf3_k1", "text": "a woman runs in a circle then stops", "frames": 48,
      "keyframes": [0, 21, 47], "stages": 1},
+    # two consecutive keyframes: their velocity carries into the generated frames
+    # (pmg.decode.carry_velocity, anchor_poses)
     {"name": "kf3_k3", "text": "the person kicks with the left leg, then sits down", "frames": 48,
-     "keyframes": [0, 21, 47], "stages": 3},
+     "keyframes": [0, 21, 22], "stages": 3},
 ]
 # The world transform applied to the dataset clip the golden keyframes come from, so the
 # canonicalization (yaw + XZ shift) is exercised: p_world = p @ R_y(yaw) + shift.

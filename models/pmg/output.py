@@ -2,13 +2,14 @@
 order (docs/contract.md section 7).
 
 1. ``pmg.decode``: root yaw, XZ and height from the velocity channels, anchored to the
-   given frames; joints from ric;
+   given frames; joints from ric, smoothed over time (``pmg.smooth``);
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
-3. ``pmg.footlock``: feet pinned while the contact channels say so (``foot_lock``);
-4. given frames are set to the given poses exactly (the stages above reproduce them to
+3. ``pmg.floor``: the body lifted where a foot is below the floor;
+4. ``pmg.footlock``: feet pinned while the contact channels say so (``foot_lock``);
+5. given frames are set to the given poses exactly (the stages above reproduce them to
    round-off; this makes it exact);
-5. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
+6. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
    the final joints (``pmg.skeleton.inverse_kinematics``).
 """
 
@@ -18,7 +19,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import decode, footlock, skeleton
+from . import decode, floor, footlock, skeleton
 from .motion import PMG_CONTACT, CanonicalTransform, output_placement
 
 
@@ -32,7 +33,7 @@ class Output:
 
 def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None,
                      foot_lock: bool = True) -> np.ndarray:
-    """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-4);
+    """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-5);
     rows outside ``known`` are 0."""
     return _canonical(raw, given, known, foot_lock)[0]
 
@@ -46,9 +47,11 @@ def _canonical(raw, given, known, foot_lock) -> tuple[np.ndarray, np.ndarray]:
     decoded = decode.decode_joints(raw, given, known)
     offsets = skeleton.frame_offsets(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
     lengths = skeleton.bone_lengths(offsets)
+    level = floor.floor_level(decoded[given])
     out = np.zeros_like(decoded)
     for lo, hi in decode.runs(known):
         p, _ = skeleton.rebuild(decoded[lo:hi], offsets[lo:hi])
+        p = floor.lift(p, given[lo:hi], level)
         if foot_lock:
             p = footlock.lock_feet(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi])
         out[lo:hi] = p

@@ -1,4 +1,4 @@
-"""The output stages (pmg.decode, pmg.skeleton, pmg.footlock, pmg.output) on hand-made
+"""The output stages (pmg.decode, pmg.smooth, pmg.skeleton, pmg.floor, pmg.footlock, pmg.output) on hand-made
 features and poses whose answers are known."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pmg import decode, footlock, skeleton
+from pmg import decode, floor, footlock, skeleton, smooth
 from pmg.data import synth_clip
 from pmg.motion import PMG_DIM, REFERENCE_BONE_LENGTHS, bone_lengths, keyframe_raw267
 from pmg.output import canonical_joints
@@ -269,3 +269,96 @@ def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():
         assert len(parts) > 1
         for lo, hi, pin in parts:
             np.testing.assert_allclose(out[lo:hi, ankle][:, [0, 2]], np.broadcast_to(pin, (hi - lo, 2)), atol=1e-6)
+
+
+def test_smoothing_removes_frame_rate_jitter_keeps_a_steady_motion_and_the_keyframes():
+    rng = np.random.default_rng(6)
+    n = 60
+    t = np.arange(n, dtype=np.float64)
+    # a slow, linear motion per coordinate, with jitter from frame to frame on top
+    steady = rng.normal(0, 0.3, (1, 21, 3)) + 0.01 * t[:, None, None] * rng.normal(0, 1, (1, 21, 3))
+    jitter = rng.normal(0, 0.02, (n, 21, 3))
+    given = np.zeros(n, bool)
+    given[[0, 20, 41]] = True
+    out = smooth.smooth_poses(steady + jitter, given)
+    np.testing.assert_array_equal(out[given], (steady + jitter)[given])  # given frames untouched
+    # a linear motion is its own Gaussian mean wherever the kernel is whole
+    inner = [u for u in range(smooth.RADIUS, n - smooth.RADIUS) if not given[u]]
+    np.testing.assert_allclose(smooth.smooth_poses(steady, given)[inner], steady[inner], atol=1e-12)
+
+    def acc(x):
+        return np.abs(x[2:] - 2 * x[1:-1] + x[:-2]).mean()
+
+    assert acc(out - steady) < 0.3 * acc(jitter)
+    # a run of one frame, and the ends of a run, use the part of the kernel inside it
+    one = rng.normal(0, 1, (1, 21, 3))
+    np.testing.assert_array_equal(smooth.smooth_poses(one, np.zeros(1, bool)), one)
+    w = smooth.weights()[smooth.RADIUS:]
+    x = rng.normal(0, 1, (n, 21, 3))
+    expect = np.tensordot(w / w.sum(), x[:smooth.RADIUS + 1], axes=(0, 0))
+    np.testing.assert_allclose(smooth.smooth_poses(x, np.zeros(n, bool))[0], expect, atol=1e-12)
+
+
+def test_floor_lifts_sinking_feet_and_leaves_keyframes_and_a_lower_floor_alone():
+    n = 40
+    pose = _pose()
+    pose[:, 1] -= pose[:, 1].min()  # lowest joint on the floor
+    p = np.repeat(pose[None], n, axis=0)
+    p[10:25, :, 1] -= 0.08  # the body sinks 8 cm for 15 frames
+    given = np.zeros(n, bool)
+    given[0] = True
+    out = floor.lift(p, given, 0.0)
+    np.testing.assert_array_equal(out[0], p[0])  # a given frame does not move
+    feet = out[:, floor.FEET, 1].min(axis=1)
+    # lifted onto the floor where the lift has faded in, never pushed under it elsewhere
+    far = [t for t in range(10, 25) if t >= decode.FADE]
+    assert far and np.all(feet[far] > -1e-9)
+    assert np.all(feet > -0.08 - 1e-9)
+    # the body only moves up and down, by one amount per frame
+    np.testing.assert_array_equal(out[..., [0, 2]], p[..., [0, 2]])
+    d = out[..., 1] - p[..., 1]
+    np.testing.assert_allclose(d, d[:, :1].repeat(22, axis=1), atol=1e-12)
+    # the lift changes slowly: no frame-to-frame step above 8 cm / WINDOW
+    assert np.abs(np.diff(d[:, 0])).max() <= 0.08 / floor.WINDOW + 1e-9
+    # nothing moves when the feet are above the floor
+    np.testing.assert_array_equal(floor.lift(p + [0, 0.1, 0], given, 0.0), p + [0, 0.1, 0])
+    # a user's character on a floor 1 m lower is lifted onto its own floor, not onto ours
+    low = p - [0, 1.0, 0]
+    level = floor.floor_level(low[given])
+    assert level == pytest.approx(-1.0)
+    np.testing.assert_allclose(floor.lift(low, given, level), out - [0, 1.0, 0], atol=1e-12)
+    assert floor.floor_level(np.zeros((0, 22, 3))) == 0.0
+
+
+def test_consecutive_given_frames_carry_their_velocity_into_the_generated_frames():
+    n = 30
+    raw = _raw_still(n, _pose())
+    raw[:, 4:7] = 0.0  # the model says: stand still
+    given = np.zeros(n, bool)
+    given[:5] = True  # a context of 5 frames walking 4 cm a frame along +X, facing +Z
+    raw[:5, 0] = 0.0
+    raw[:5, 1] = 0.04 * np.arange(5)
+    raw[:5, 3] = 0.0
+    phi, root, _ = decode.decode_root(raw, given)
+    steps = np.diff(root[:, 0])
+    np.testing.assert_allclose(steps[:4], 0.04, atol=1e-12)  # the given frames themselves
+    # the first generated step continues the context, then the model's standing still
+    # takes over linearly over FADE steps
+    np.testing.assert_allclose(steps[4:4 + decode.FADE], 0.04 * (1 - np.arange(decode.FADE) / decode.FADE),
+                               atol=1e-12)
+    np.testing.assert_allclose(steps[4 + decode.FADE:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(root[:, 2], 0.0, atol=1e-12)
+    np.testing.assert_allclose(phi, 0.0, atol=1e-12)
+    # one given frame alone has no velocity: nothing is carried
+    g1 = np.zeros(n, bool)
+    g1[4] = True
+    _, root1, _ = decode.decode_root(raw, g1)
+    np.testing.assert_allclose(root1[5:, 0], root1[4, 0], atol=1e-12)
+    # the pose: the neighbour of a consecutive pair continues its motion
+    rng = np.random.default_rng(8)
+    ric = np.repeat(rng.normal(0, 0.3, (1, 21, 3)), n, axis=0)
+    vel = rng.normal(0, 0.01, (21, 3))
+    ric[:5] += np.arange(5)[:, None, None] * vel
+    out = decode.anchor_poses(ric, given)
+    e = ric[4] + vel - ric[5]
+    np.testing.assert_allclose(out[5] - ric[5], 0.9 * e, atol=1e-12)

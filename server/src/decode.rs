@@ -19,18 +19,23 @@
 //!   is mostly the user's character against the reference skeleton: a taller one keeps
 //!   its feet on the floor only if the shift stays);
 //! - with no given frame, frame 0 is at the XZ origin with yaw 0;
-//! - the root-relative pose (ric) of generated frames is moved by each given frame's
-//!   mismatch (its pose minus its nearest generated neighbour's), fading out over
+//! - the root-relative pose (ric) of generated frames is smoothed over time
+//!   ([`smooth`]: the channels jitter from frame to frame), then moved by each given
+//!   frame's mismatch (its pose minus its nearest generated neighbour's), fading out over
 //!   `FADE` frames (or linearly to a nearer given frame), so that the motion runs into
 //!   each keyframe instead of jumping to it.
 //!
 //! A given frame's velocity and height dims are not part of what it carries, so it
-//! uses those of its nearest generated neighbour (the next frame first). `known`
+//! uses those of its nearest generated neighbour (the next frame first). Two
+//! consecutive given frames (a timeline window's context, or a user's) do say how the
+//! motion moves: the generated frames next to them take that velocity over, fading out
+//! over `FADE` frames, for the root (`carry_velocity`) and the pose (`anchored_ric`). `known`
 //! restricts decoding to the frames obtained so far (a stage event): each maximal run
 //! of known frames is decoded on its own. Everything runs in f64 on the de-normalized
 //! f32 features.
 
 use crate::motion::{self, rot_y, FEATURE_DIM, JOINTS};
+use crate::smooth;
 
 /// Joint positions of one frame, f64.
 pub type Joints = [[f64; 3]; JOINTS];
@@ -55,12 +60,14 @@ fn ric_of(raw: &[f32], t: usize) -> Ric {
     std::array::from_fn(|j| std::array::from_fn(|c| at(raw, t, RIC + 3 * j + c)))
 }
 
-/// The ric of every frame with each run's generated frames moved by its given frames'
-/// mismatches (`pmg.decode.anchor_poses`): weight `1 - |t - a| / L` clipped at 0, `L` =
-/// `FADE` or the distance to the next / previous given frame when that is nearer.
+/// The ric of every frame with each run's generated frames smoothed ([`smooth`]), then
+/// moved by its given frames' mismatches (`pmg.decode.anchor_poses`): weight
+/// `1 - |t - a| / L` clipped at 0, `L` = `FADE` or the distance to the next / previous
+/// given frame when that is nearer.
 fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
     let mut ric: Vec<Ric> = (0..given.len()).map(|t| ric_of(raw, t)).collect();
     for (lo, hi) in runs(known) {
+        smooth::smooth_poses(&mut ric[lo..hi], &given[lo..hi]);
         let anchors: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
         let err: Vec<Ric> = anchors
             .iter()
@@ -72,12 +79,20 @@ fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
                 } else {
                     None
                 };
-                match nb {
-                    Some(nb) => std::array::from_fn(|j| {
-                        std::array::from_fn(|c| ric[a][j][c] - ric[nb][j][c])
-                    }),
-                    None => [[0.0; 3]; JOINTS - 1],
-                }
+                let Some(nb) = nb else {
+                    return [[0.0; 3]; JOINTS - 1];
+                };
+                // a given frame on a's other side gives the motion's velocity: the
+                // neighbour should continue it, not stop at a's pose
+                let other = (2 * a)
+                    .checked_sub(nb)
+                    .filter(|&o| o < hi && o >= lo && given[o]);
+                std::array::from_fn(|j| {
+                    std::array::from_fn(|c| {
+                        let carry = other.map_or(0.0, |o| ric[a][j][c] - ric[o][j][c]);
+                        ric[a][j][c] + carry - ric[nb][j][c]
+                    })
+                })
             })
             .collect();
         for t in (lo..hi).filter(|&t| !given[t]) {
@@ -192,6 +207,7 @@ fn root_channels(
             }
         }
     }
+    carry_velocity(raw, given, lo, hi, &mut v);
     // the height channel jitters from frame to frame: a centred mean over
     // 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
     let raw_h = h.clone();
@@ -203,6 +219,41 @@ fn root_channels(
         *ht = raw_h[a..b].iter().sum::<f64>() / (b - a) as f64;
     }
     (w, v, h)
+}
+
+/// Two consecutive given frames say how the root moves (a timeline window's context
+/// does): the generated frames next to them take that over. For a given frame a with a
+/// given frame on one side and a generated one on the other, the pair's XZ velocity
+/// (in the channels' convention) minus the channel of the first generated step is added
+/// to the generated steps going away from a, fading linearly over `FADE` steps (weight
+/// `1 - k / FADE` for the k-th step); `pmg.decode.carry_velocity`. The yaw rate is not
+/// carried: a given frame's yaw is its own pose's facing, which moves with the pose.
+fn carry_velocity(raw: &[f32], given: &[bool], lo: usize, hi: usize, v: &mut [[f64; 2]]) {
+    let inside = |t: isize| t >= lo as isize && t < hi as isize;
+    for a in (lo..hi).filter(|&a| given[a]) {
+        for side in [1isize, -1] {
+            let (nb, other) = (a as isize + side, a as isize - side);
+            if !(inside(nb) && !given[nb as usize] && inside(other) && given[other as usize]) {
+                continue;
+            }
+            // the pair's step, from the earlier frame p to the later q (index p)
+            let (p, q) = (a.min(other as usize), a.max(other as usize));
+            let d = [at(raw, q, 1) - at(raw, p, 1), at(raw, q, 3) - at(raw, p, 3)];
+            let (s, c) = at(raw, q, 0).sin_cos();
+            let pair_v = [d[0] * c + d[1] * s, -d[0] * s + d[1] * c]; // `step` inverted
+            let first = if side == 1 { a } else { a - 1 };
+            let dv = [pair_v[0] - v[first][0], pair_v[1] - v[first][1]];
+            for k in 0..FADE {
+                let t = first as isize + side * k as isize;
+                if !inside(t) || (given[t as usize] && (side == -1 || k > 0)) {
+                    break;
+                }
+                let (t, f) = (t as usize, 1.0 - k as f64 / FADE as f64);
+                v[t][0] += dv[0] * f;
+                v[t][1] += dv[1] * f;
+            }
+        }
+    }
 }
 
 /// The decoded root of raw (de-normalized) canonical features `[n * 267]`. `given`:

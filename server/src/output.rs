@@ -2,14 +2,16 @@
 //! in order (docs/contract.md section 7; the Python reference is `models/pmg/output.py`).
 //!
 //! 1. [`decode`](crate::decode): root yaw, XZ and height from the velocity channels,
-//!    anchored to the given frames; joints from ric;
+//!    anchored to the given frames; joints from ric, smoothed over time
+//!    ([`smooth`](crate::smooth));
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
-//! 3. [`footlock`](crate::footlock): feet pinned while the contact channels say so
+//! 3. [`floor`](crate::floor): the body lifted where a foot is below the floor;
+//! 4. [`footlock`](crate::footlock): feet pinned while the contact channels say so
 //!    (the request's `foot_lock`), on the bone lengths of those offsets;
-//! 4. given frames set to the given poses exactly (the stages above reproduce them to
+//! 5. given frames set to the given poses exactly (the stages above reproduce them to
 //!    round-off; this makes it exact);
-//! 5. the placement ([`Canonical::placement`]) to world space, and the rotations of the
+//! 6. the placement ([`Canonical::placement`]) to world space, and the rotations of the
 //!    final world joints (IK again).
 //!
 //! The engine runs this for the result (every frame) and for each stage event (the
@@ -18,6 +20,7 @@
 //! joints (FK), which is what a BVH or glTF export needs.
 
 use crate::decode::{self, Joints};
+use crate::floor;
 use crate::footlock;
 use crate::motion::{Canonical, FEATURE_DIM, JOINTS};
 use crate::request::{Pose, Rotations};
@@ -40,7 +43,7 @@ pub struct Output {
     pub placement: Canonical,
 }
 
-/// Canonical joints (stages 1-4) of raw (de-normalized) features `[n * 267]`; `given`
+/// Canonical joints (stages 1-5) of raw (de-normalized) features `[n * 267]`; `given`
 /// marks the given frames, `known` the frames to process (frames outside are 0).
 pub fn canonical_joints(
     raw: &[f32],
@@ -67,11 +70,13 @@ fn canonical(
         .collect();
     let offsets = skeleton::frame_offsets(n, &keyframes);
     let lengths: Vec<skeleton::Lengths> = offsets.iter().map(skeleton::bone_lengths).collect();
+    let level = floor::floor_level(keyframes.iter().map(|(_, p)| p));
     let mut out = vec![[[0.0; 3]; JOINTS]; n];
     for (lo, hi) in decode::runs(known) {
-        let rigid: Vec<Joints> = (lo..hi)
+        let mut rigid: Vec<Joints> = (lo..hi)
             .map(|t| skeleton::rebuild(&decoded[t], &offsets[t]).0)
             .collect();
+        floor::lift(&mut rigid, &given[lo..hi], level);
         let run = if foot_lock {
             let contact: Vec<[f64; 4]> = (lo..hi)
                 .map(|t| {

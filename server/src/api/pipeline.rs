@@ -27,8 +27,9 @@ pub struct Submitted {
     /// The whole motion's frames.
     pub frames: usize,
     pub fps: f64,
-    /// How the motion is generated (one window for a request that fits the model).
-    pub windows: Vec<Window>,
+    /// How the motion is generated (one window for a request that fits the model);
+    /// a timeline's run shares it.
+    pub windows: Arc<[Window]>,
     pub deadline: Deadline,
     engine: EngineHandle,
     _accepted: Option<Accepted>,
@@ -46,7 +47,7 @@ enum Run {
 struct TimelineRun {
     request: GenerateRequest,
     segments: Vec<Segment>,
-    windows: Vec<Window>,
+    windows: Arc<[Window]>,
     /// 0-based index of the running window.
     current: usize,
     jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
@@ -166,6 +167,7 @@ pub fn start(
         formats,
     } = validated;
     let frames = request.frames;
+    let windows: Arc<[Window]> = windows.into();
     let options = SubmitOptions {
         // the engine drops the job itself once the deadline has passed
         deadline: Some(deadline.at.into_std()),
@@ -182,7 +184,7 @@ pub fn start(
         let mut run = TimelineRun {
             request,
             segments,
-            windows: windows.clone(),
+            windows: Arc::clone(&windows),
             current: 0,
             jobs: StreamMap::new(),
             results: vec![None; samples],

@@ -1,0 +1,64 @@
+"""Floor: generated feet do not sink below the floor.
+
+The root height comes from the model's height channel, shifted to meet the keyframes
+(``pmg.decode``); the legs come from the model's pose. When the two disagree (a keyframe
+crouches deeper than the model does, a character stands on bent knees where the model's
+legs are straight) the feet go through the floor: on HumanML3D clip 012314 the lowest
+foot of a motion was 17.5 cm under it on average (pmg-eval, 4 placements of the given
+frames), 6.3 cm with this stage. It lifts the whole body by what the lowest foot joint
+lacks, smoothly:
+
+1. the floor is ``y = 0`` (the contract's), or the lowest foot joint of the given frames
+   when that is lower (a user's character on a lower floor is not lifted onto ours);
+2. per frame t of a run, the sink ``d[t] = max(0, floor - min y of joints 7, 8, 10, 11)``
+   (ankles and balls of the feet);
+3. its running maximum over ``t - WINDOW .. t + WINDOW`` (cut at the run), then the
+   running mean of that over the same window: a lift that covers the sink and changes
+   slowly;
+4. the lift fades in from the given frames, ``min(1, distance to the nearest given frame /
+   FADE)``, so that keyframes stay where they are and the motion does not jump next to
+   them; every joint's y is raised by the faded lift.
+
+It runs after the rigid skeleton (the bone lengths are final) and before the foot lock
+(which pins feet in XZ at the heights this leaves). The Rust service does the same
+(server/src/floor.rs); docs/contract.md section 7.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .decode import FADE
+
+FEET = (7, 8, 10, 11)  # ankles and balls of the feet
+WINDOW = 5  # frames each side of the lift's running maximum and mean
+
+
+def floor_level(keyframes: np.ndarray) -> float:
+    """The floor's height: 0, or the lowest foot joint of the given poses [G, 22, 3]
+    when that is lower."""
+    keyframes = np.asarray(keyframes, dtype=np.float64)
+    if len(keyframes) == 0:
+        return 0.0
+    return min(0.0, float(keyframes[:, FEET, 1].min()))
+
+
+def _running(x: np.ndarray, reduce) -> np.ndarray:
+    n = len(x)
+    return np.array([reduce(x[max(0, t - WINDOW):min(n, t + WINDOW + 1)]) for t in range(n)])
+
+
+def lift(joints: np.ndarray, given: np.ndarray, floor: float) -> np.ndarray:
+    """Joints [n, 22, 3] of one run with the body raised where a foot is below
+    ``floor``; given frames (weight 0) are not moved."""
+    p = np.array(joints, dtype=np.float64)
+    given = np.asarray(given, dtype=bool)
+    n = len(p)
+    sink = np.maximum(0.0, floor - p[:, FEET, 1].min(axis=1))
+    up = _running(_running(sink, np.max), np.mean)
+    anchors = np.nonzero(given)[0]
+    if len(anchors):
+        dist = np.abs(np.arange(n)[:, None] - anchors[None, :]).min(axis=1)
+        up = up * np.minimum(1.0, dist / FADE)
+    p[:, :, 1] += up[:, None]
+    return p

@@ -1,0 +1,48 @@
+"""Pose smoothing: the generated root-relative poses (ric) without their frame-to-frame
+jitter.
+
+The model's ric channels jitter from one frame to the next (the all-joint acceleration
+of generated motion was about 5x the real takes'), while the pose itself is close to
+the real one. A short Gaussian over time (``SIGMA = 1`` frame, weights
+``exp(-k^2 / 2 SIGMA^2)`` for offsets ``|k| <= RADIUS``) removes that jitter and keeps
+the motion; docs/results.md has what it measures with the other output stages.
+
+- It runs per run of known frames, before the keyframe anchoring of ``pmg.decode``.
+- At a run's ends the kernel is cut at the run and its weights renormalized.
+- Given frames take part as samples (the generated frames next to a keyframe are pulled
+  toward its pose) and are never changed themselves.
+
+The Rust service does the same (server/src/smooth.rs); docs/contract.md section 7.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+SIGMA = 1.0  # frames (50 ms at 20 fps)
+RADIUS = 3  # frames each side: ceil(3 SIGMA)
+
+
+def weights() -> np.ndarray:
+    """The kernel for offsets -RADIUS..RADIUS (not normalized)."""
+    k = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64)
+    return np.exp(-0.5 * (k / SIGMA) ** 2)
+
+
+def smooth_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
+    """Root-relative poses [n, ...] of one run, each generated frame t replaced by the
+    normalized Gaussian mean of frames max(0, t - RADIUS) .. min(n - 1, t + RADIUS);
+    given frames are returned unchanged."""
+    ric = np.asarray(ric, dtype=np.float64)
+    given = np.asarray(given, dtype=bool)
+    n = len(ric)
+    w = weights()
+    out = ric.copy()
+    for t in range(n):
+        if given[t]:
+            continue
+        lo, hi = max(0, t - RADIUS), min(n, t + RADIUS + 1)
+        k = w[lo - t + RADIUS:hi - t + RADIUS]
+        out[t] = np.tensordot(k / k.sum(), ric[lo:hi], axes=(0, 0))
+    return out
+

@@ -1,0 +1,140 @@
+//! Floor (docs/contract.md section 7, step 3; the Python reference is
+//! `models/pmg/floor.py`): generated feet do not sink below the floor.
+//!
+//! The root height comes from the model's height channel, shifted to meet the
+//! keyframes ([`decode`](crate::decode)); the legs come from the model's pose. When the
+//! two disagree (a keyframe crouches deeper than the model does, a character stands on
+//! bent knees where the model's legs are straight) the feet go through the floor. This
+//! stage lifts the whole body by what the lowest foot joint lacks, smoothly:
+//!
+//! 1. the floor is y = 0, or the lowest foot joint of the given frames when that is
+//!    lower (a user's character on a lower floor is not lifted onto ours);
+//! 2. per frame of a run, the sink `d[t] = max(0, floor - min y of the ankles and balls
+//!    of the feet)`;
+//! 3. its running maximum over `t - WINDOW ..= t + WINDOW` (cut at the run), then the
+//!    running mean of that over the same window: a lift that covers the sink and
+//!    changes slowly;
+//! 4. the lift fades in from the given frames, `min(1, distance to the nearest given
+//!    frame / FADE)`, so keyframes stay where they are and the motion does not jump
+//!    next to them; every joint's y is raised by the faded lift.
+//!
+//! It runs after the rigid skeleton (the bone lengths are final) and before the foot
+//! lock, which pins feet in XZ at the heights this leaves.
+
+use crate::decode::{Joints, FADE};
+
+/// The ankles and balls of the feet.
+pub const FEET: [usize; 4] = [7, 8, 10, 11];
+/// Frames each side of the lift's running maximum and mean.
+pub const WINDOW: usize = 5;
+
+/// The lowest foot joint of a pose.
+fn lowest_foot(p: &Joints) -> f64 {
+    FEET.iter().map(|&j| p[j][1]).fold(f64::INFINITY, f64::min)
+}
+
+/// The floor's height: 0, or the lowest foot joint of the given poses when that is lower.
+pub fn floor_level<'a>(keyframes: impl IntoIterator<Item = &'a Joints>) -> f64 {
+    keyframes.into_iter().map(lowest_foot).fold(0.0, f64::min)
+}
+
+/// Each frame's reduction (`f`) of `x` over the frames within `WINDOW` of it.
+fn running(x: &[f64], f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
+    let n = x.len();
+    (0..n)
+        .map(|t| f(&x[t.saturating_sub(WINDOW)..(t + WINDOW + 1).min(n)]))
+        .collect()
+}
+
+/// Raises the joints of one run where a foot is below `floor`; given frames (weight
+/// 0) do not move.
+pub fn lift(joints: &mut [Joints], given: &[bool], floor: f64) {
+    let sink: Vec<f64> = joints
+        .iter()
+        .map(|p| (floor - lowest_foot(p)).max(0.0))
+        .collect();
+    let envelope = running(&sink, |w| {
+        w.iter().copied().fold(f64::NEG_INFINITY, f64::max)
+    });
+    let up = running(&envelope, |w| w.iter().sum::<f64>() / w.len() as f64);
+    let anchors: Vec<usize> = (0..given.len()).filter(|&t| given[t]).collect();
+    for (t, p) in joints.iter_mut().enumerate() {
+        let fade = anchors
+            .iter()
+            .map(|&a| a.abs_diff(t))
+            .min()
+            .map_or(1.0, |d| (d as f64 / FADE as f64).min(1.0));
+        for joint in p.iter_mut() {
+            joint[1] += up[t] * fade;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn standing(n: usize) -> Vec<Joints> {
+        (0..n)
+            .map(|_| std::array::from_fn(|j| [0.1 * j as f64, 0.2 - 0.05 * j as f64, 0.0]))
+            .collect()
+    }
+
+    #[test]
+    fn sinking_feet_are_lifted_and_keyframes_stay() {
+        let n = 40;
+        let mut p = standing(n);
+        let floor_at = lowest_foot(&p[0]);
+        for f in p.iter_mut() {
+            for j in f.iter_mut() {
+                j[1] -= floor_at;
+            }
+        }
+        for f in &mut p[10..25] {
+            for j in f.iter_mut() {
+                j[1] -= 0.08;
+            }
+        }
+        let before = p.clone();
+        let mut given = vec![false; n];
+        given[0] = true;
+        lift(&mut p, &given, 0.0);
+        assert_eq!(p[0], before[0]);
+        for (t, f) in p.iter().enumerate().take(25).skip(FADE) {
+            assert!(lowest_foot(f) > -1e-9, "frame {t}: {}", lowest_foot(f));
+        }
+        for t in 0..n {
+            let d = p[t][0][1] - before[t][0][1];
+            assert!((0.0..=0.08 + 1e-12).contains(&d));
+            for j in 0..22 {
+                assert!((p[t][j][1] - before[t][j][1] - d).abs() < 1e-12);
+                assert_eq!(p[t][j][0], before[t][j][0]);
+                assert_eq!(p[t][j][2], before[t][j][2]);
+            }
+        }
+        // above the floor nothing moves
+        let mut high = before.clone();
+        for f in high.iter_mut() {
+            for j in f.iter_mut() {
+                j[1] += 0.1;
+            }
+        }
+        let want = high.clone();
+        lift(&mut high, &given, 0.0);
+        assert_eq!(high, want);
+    }
+
+    #[test]
+    fn the_floor_is_zero_or_the_keyframes_lowest_foot() {
+        let p = standing(2);
+        let low = lowest_foot(&p[0]);
+        assert!(low < 0.0);
+        assert_eq!(floor_level(&p), low);
+        assert_eq!(floor_level(&[] as &[Joints]), 0.0);
+        let mut up = p[0];
+        for j in up.iter_mut() {
+            j[1] += 5.0;
+        }
+        assert_eq!(floor_level([&up]), 0.0);
+    }
+}
