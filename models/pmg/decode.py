@@ -34,8 +34,8 @@ A given frame's velocity and height dims are not part of what it carries (they a
 mean after de-normalization), so a given frame uses those of its nearest generated
 neighbour (the next frame first). Two consecutive given frames (a timeline window's
 context, or a user's) do say how the motion moves: the generated frames next to them
-take that velocity over, fading out over 0.5 s, for the root XZ (``carry_velocity``) and the
-pose (``anchor_poses``). Without it each window of a timeline started from a near
+take that velocity over, fading out over 0.5 s, for the root XZ (``carry_velocity``)
+and the pose (``anchor_poses``). Without it each window of a timeline started from a near
 standstill: in the timeline test (server/tests/timeline.rs) the mean all-joint
 acceleration across a window's first frame was 19.3 m/s^2 against 9.2 inside the
 windows (worst seam 48.8); with it 12.7 against 9.0 (worst 28.5).
@@ -116,8 +116,9 @@ def carry_velocity(raw: np.ndarray, given: np.ndarray, lo: int, hi: int, v: np.n
     the generated steps going away from a, fading linearly over FADE steps (weight
     ``1 - k / FADE`` for the k-th step). In place on v. The yaw rate is not carried: a
     given frame's yaw is its own pose's facing, which moves with the pose from frame to
-    frame (carried, it turned the path: the joint error at 4 given frames went from 7.7
-    to 18.2 cm on the Bandai test takes with a consecutive pair; 7.2 without it)."""
+    frame (carried, it turned the path: at 4 given frames, on the 5 of 32 Bandai test takes
+    whose given frames held a consecutive pair, the joint error went from 7.7 cm without
+    any carry to 18.2 with the yaw rate carried too, and to 7.2 with this)."""
     for a in range(lo, hi):
         if not given[a]:
             continue
@@ -134,7 +135,7 @@ def carry_velocity(raw: np.ndarray, given: np.ndarray, lo: int, hi: int, v: np.n
             dv = pair_v - v[first]
             for k in range(FADE):
                 t = first + side * k
-                if not (lo <= t < hi) or (side == 1 and k > 0 and given[t]) or (side == -1 and given[t]):
+                if not lo <= t < hi or (given[t] and (side == -1 or k > 0)):
                     break
                 v[t] += dv * (1.0 - k / FADE)
 
@@ -216,7 +217,6 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
-
 def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     """Root-relative poses [n, 21, 3] (ric) of one run, each generated frame moved by the
     given frames' mismatches so that the motion runs into every keyframe instead of
@@ -224,8 +224,8 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     generated neighbour's (a+1, else a-1), the pose plus its velocity when the frame on
     a's other side is given too (consecutive given frames, e.g. a timeline window's
     context, say how the motion moves: the neighbour continues it); it is added with
-    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = FADE or, towards a nearer given frame, the distance to it (then
-    the two weights are linear between them and sum to 1)."""
+    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = FADE or, towards a nearer given
+    frame, the distance to it (then the two weights are linear between them and sum to 1)."""
     n = len(ric)
     out = ric.copy()
     anchors = [int(a) for a in np.nonzero(given)[0]]
