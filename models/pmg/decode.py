@@ -10,9 +10,22 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   (``phi[t+1] = phi[t] + 2 w[t]``, ``root[t+1] = root[t] + (vx[t], 0, vz[t]) @ R_y(phi[t+1])``);
 - between two consecutive given frames a < b the path is integrated forward from a and
   its remaining mismatch at b is spread linearly over a..b: first the yaw (the shortest
-  way round), then, with the corrected yaw, the XZ position. The motion leaves a and
+  way round), then, with the corrected yaw, the XZ position (eased where a or b belongs
+  to a consecutive given pair, ``ease``). The motion leaves a and
   arrives at b exactly. Before the first given frame the path is integrated backwards
   from it, after the last forwards;
+- the steps between two given frames are scaled by the travel ratio
+  (``travel_ratio``: the given frames' displacement against the model's integrated one,
+  at most 1) before the mismatch is spread; beyond the first (last) given frame the steps
+  and the turn are scaled by the ratio of the first (last) span with a generated frame
+  inside. On motion it does not know, the model walks where the keyframes stand (a punch,
+  a sword fight) and walks on past the last keyframe. On 33 windows of CMU clips, which it
+  never saw (models/scripts/cmu_clip_folder.py; K = 3, 2 placements each, the same
+  samples throughout), the joint error at 2 given frames went from 67.1 to 42.2 cm with
+  the steps scaled beyond the ends, 41.6 with them scaled between given frames too (lerp
+  41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4). On the Bandai test takes: 18.1
+  to 16.2 cm at 2 given frames, 8.7 to 8.0 at 4. Scaling the turn beyond the ends too,
+  with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai;
 - root height comes from the HumanML3D root-height channel (dim 7), a 5-frame moving
   mean of it (the channel jitters: at 6,000 steps it made 80% of the root's
   acceleration), shifted by the
@@ -25,20 +38,24 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   start);
 - the root-relative pose (ric) of generated frames is smoothed over time (``pmg.smooth``:
   the ric channels jitter from frame to frame), then moved by each given frame's
-  mismatch (its pose minus its nearest generated neighbour's), fading out over 0.5 s
-  (``anchor_poses``): without it the motion jumps into each keyframe (7.4 cm per frame at
-  the given frames against 3.9 in the real takes, at 6,000 steps; 4.4 with it, and the
-  joint error at 4 given frames went from 12.2 to 11.6 cm).
+  mismatch (its pose minus its nearest generated neighbour's), linearly between two given
+  frames and fading out over 1 s beyond the first and the last (``anchor_poses``): without
+  it the motion jumps into each keyframe (7.4 cm per frame at the given frames against 3.9
+  in the real takes, at 6,000 steps; 4.4 with a 0.5 s fade). Spread over the whole span
+  and 1 s beyond the ends rather than faded over 0.5 s, it took the CMU windows' error
+  from 41.6 to 40.9 cm at 2 given frames and 24.0 to 23.4 at 4 (Bandai: 16.2 and 8.0
+  either way).
 
 A given frame's velocity and height dims are not part of what it carries (they are the
 mean after de-normalization), so a given frame uses those of its nearest generated
 neighbour (the next frame first). Two consecutive given frames (a timeline window's
 context, or a user's) do say how the motion moves: the generated frames next to them
-take that velocity over, fading out over 0.5 s, for the root XZ (``carry_velocity``)
-and the pose (``anchor_poses``). Without it each window of a timeline started from a near
-standstill: in the timeline test (server/tests/timeline.rs) the mean all-joint
-acceleration across a window's first frame was 19.3 m/s^2 against 9.2 inside the
-windows (worst seam 48.8); with it 12.7 against 9.0 (worst 28.5).
+take that velocity over, for the root XZ (``carry_velocity``, fading out over 0.5 s, and
+``ease``) and the pose (``anchor_poses``). Without it each window of a timeline started
+from a near standstill: in the timeline test (server/tests/timeline.rs) the mean
+all-joint acceleration across a window's first frame was 19.3 m/s^2 against 9.2 inside
+the windows (worst seam 48.8); with the carry 12.7 against 9.0 (worst 28.5); with this
+session's stages and ``ease``, 10.2 against 9.7 (worst 19.3).
 
 ``known`` restricts decoding to the frames obtained so far (a stage event): each maximal
 run of known frames is decoded on its own; with keyframes every run holds one (a frame
@@ -60,9 +77,12 @@ ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the y
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
 ROOT_HEIGHT = 7
 HEIGHT_SMOOTH = 2  # frames each side of the height channel's moving mean
-#: Frames over which a keyframe's pose mismatch (and a given pair's velocity) fades out
-#: (0.5 s at 20 fps).
+#: Frames over which a given pair's velocity fades out (0.5 s at 20 fps); pmg.floor's lift
+#: fades in over as many from each given frame.
 FADE = 10
+#: Frames over which a keyframe's pose mismatch fades out beyond the first and the last
+#: given frame (1 s at 20 fps); between two given frames it is spread over the whole span.
+POSE_FADE_OUT = 20
 
 
 def _wrap(a: float) -> float:
@@ -140,6 +160,33 @@ def carry_velocity(raw: np.ndarray, given: np.ndarray, lo: int, hi: int, v: np.n
                 v[t] += dv * (1.0 - k / FADE)
 
 
+def ease(u: float, paired: tuple[bool, bool]) -> float:
+    """The share of a span's XZ mismatch added at ``u = (t - a) / (b - a)``: linear, except
+    that it leaves a given frame that ends a consecutive given pair (``paired[0]``) and
+    arrives at one that starts one (``paired[1]``) with zero slope, so that the motion keeps
+    the pair's velocity there (a timeline window leaves its context at the context's pace:
+    with a linear share, a keyframe 40 m from where the model ran made a seam of 88 m/s^2
+    in the timeline test; with this, 19)."""
+    start, end = bool(paired[0]), bool(paired[1])
+    if start and end:
+        return u * u * (3.0 - 2.0 * u)
+    if start:
+        return u * u
+    if end:
+        return u * (2.0 - u)
+    return u
+
+
+def travel_ratio(keyframes: np.ndarray, model: np.ndarray) -> float:
+    """How much of the model's travel between two given frames the given frames confirm:
+    ``|keyframes| / |model|`` (their XZ displacement against the model's integrated one)
+    when the model travels further, else 1. On motion the model does not know it walks
+    where the keyframes stand (a punch, a sword fight); scaled by this, its steps keep
+    their shape and lose the distance the keyframes do not show."""
+    k, m = float(np.hypot(*keyframes)), float(np.hypot(*model))
+    return k / m if m > k else 1.0
+
+
 def _step(v: np.ndarray, phi: float) -> np.ndarray:
     """(vx, 0, vz) @ R_y(phi), XZ only."""
     c, s = math.cos(phi), math.sin(phi)
@@ -177,9 +224,7 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
             continue
         a0 = anchors[0]
         phi[a0], xz[a0] = raw[a0, 0], raw[a0, [1, 3]]
-        for t in range(a0 - 1, lo - 1, -1):  # backwards from the first given frame
-            phi[t] = phi[t + 1] - 2.0 * w[t]
-            xz[t] = xz[t + 1] - _step(v[t], phi[t + 1])
+        ratios = []  # the travel ratio of each span with a generated frame inside
         for a, b in zip(anchors[:-1], anchors[1:]):
             # yaw: integrate, then spread the mismatch (shortest way round) over a..b
             for t in range(a + 1, b + 1):
@@ -188,16 +233,28 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
             span = b - a
             for t in range(a + 1, b + 1):
                 phi[t] += e * (t - a) / span
-            # position, with the corrected yaw
+            # position, with the corrected yaw: integrate, scale the steps by the travel
+            # ratio, spread the rest of the mismatch
             for t in range(a + 1, b + 1):
                 xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
-            err = raw[b, [1, 3]] - xz[b]
+            r = travel_ratio(raw[b, [1, 3]] - raw[a, [1, 3]], xz[b] - xz[a])
             for t in range(a + 1, b + 1):
-                xz[t] += err * ((t - a) / span)
+                xz[t] = xz[t - 1] + r * _step(v[t - 1], phi[t])
+            err = raw[b, [1, 3]] - xz[b]
+            paired = (a > lo and given[a - 1], b + 1 < hi and given[b + 1])
+            for t in range(a + 1, b + 1):
+                xz[t] += err * ease((t - a) / span, paired)
+            if span >= 2:
+                ratios.append(r)
+        # beyond the given frames the nearest span's ratio scales the travel and the turn
+        r0, r1 = (ratios[0], ratios[-1]) if ratios else (1.0, 1.0)
+        for t in range(a0 - 1, lo - 1, -1):  # backwards from the first given frame
+            phi[t] = phi[t + 1] - r0 * 2.0 * w[t]
+            xz[t] = xz[t + 1] - r0 * _step(v[t], phi[t + 1])
         last = anchors[-1]
         for t in range(last + 1, hi):  # forwards from the last given frame
-            phi[t] = phi[t - 1] + 2.0 * w[t - 1]
-            xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
+            phi[t] = phi[t - 1] + r1 * 2.0 * w[t - 1]
+            xz[t] = xz[t - 1] + r1 * _step(v[t - 1], phi[t])
         # height: the model's channel, shifted to meet the given frames
         d = {a: float(raw[a, 2] - h[a]) for a in anchors}
         for t in range(lo, hi):
@@ -224,8 +281,9 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     generated neighbour's (a+1, else a-1), the pose plus its velocity when the frame on
     a's other side is given too (consecutive given frames, e.g. a timeline window's
     context, say how the motion moves: the neighbour continues it); it is added with
-    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = FADE or, towards a nearer given
-    frame, the distance to it (then the two weights are linear between them and sum to 1)."""
+    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = the distance to the next (previous)
+    given frame, POSE_FADE_OUT beyond the last (first): between two given frames the
+    corrections are linear and their weights sum to 1."""
     n = len(ric)
     out = ric.copy()
     anchors = [int(a) for a in np.nonzero(given)[0]]
@@ -247,9 +305,9 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     nxt = {a: b for a, b in zip(anchors[:-1], anchors[1:])}
     prv = {b: a for a, b in nxt.items()}
     for a in anchors:
-        # fade over FADE frames, or to the next/previous anchor when that is nearer
-        after = min(FADE, nxt.get(a, n + FADE) - a)
-        before = min(FADE, a - prv.get(a, -FADE - 1))
+        # linear to the next / previous anchor, over POSE_FADE_OUT frames beyond the ends
+        after = nxt[a] - a if a in nxt else POSE_FADE_OUT
+        before = a - prv[a] if a in prv else POSE_FADE_OUT
         w = np.where(t >= a, 1 - (t - a) / after, 1 - (a - t) / before)
         corr += np.clip(w, 0, 1)[:, None, None] * err[a]
     gen = ~given

@@ -221,22 +221,23 @@ def test_output_meets_keyframes_and_is_rigid():
 
 def test_pose_anchoring_runs_into_the_keyframes_and_fades():
     rng = np.random.default_rng(5)
-    n = 40
+    n = 70
     ric = rng.normal(0, 0.3, (n, 21, 3))
     given = np.zeros(n, bool)
     given[[5, 12, 35]] = True
     out = decode.anchor_poses(ric, given)
     np.testing.assert_array_equal(out[given], ric[given])  # given frames untouched
-    # the neighbour after 12 and after 35 (no other given frame in reach) moves by 9/10 of
-    # the mismatch; between 5 and 12 (7 apart) the two weights are linear and sum to 1
-    for a in (12, 35):
-        np.testing.assert_allclose(out[a + 1] - ric[a + 1], 0.9 * (ric[a] - ric[a + 1]), atol=1e-12)
-    e5, e12 = ric[5] - ric[6], ric[12] - ric[13]
+    e5, e12, e35 = ric[5] - ric[6], ric[12] - ric[13], ric[35] - ric[36]
+    # between two given frames the weights are linear over the whole span and sum to 1
     np.testing.assert_allclose(out[9] - ric[9], (3 / 7) * e5 + (4 / 7) * e12, atol=1e-12)
-    # beyond FADE frames from every given frame nothing moves
-    far = [t for t in range(n) if min(abs(t - a) for a in (5, 12, 35)) >= decode.FADE]
-    assert far and np.array_equal(out[far], ric[far])
-    # a pose that does not move becomes the linear interpolation of two near keyframes
+    np.testing.assert_allclose(out[20] - ric[20], (15 / 23) * e12 + (8 / 23) * e35, atol=1e-12)
+    # beyond the first and the last given frame the mismatch fades over POSE_FADE_OUT frames
+    fade = decode.POSE_FADE_OUT
+    np.testing.assert_allclose(out[36] - ric[36], (1 - 1 / fade) * e35, atol=1e-12)
+    np.testing.assert_allclose(out[0] - ric[0], (1 - 5 / fade) * e5, atol=1e-12)
+    far = np.arange(35 + fade, n)
+    assert len(far) and np.array_equal(out[far], ric[far])
+    # a pose that does not move becomes the linear interpolation of two keyframes
     still = np.repeat(ric[:1], n, axis=0)
     still[5], still[12] = ric[5], ric[12]
     g2 = np.isin(np.arange(n), [5, 12])
@@ -245,6 +246,73 @@ def test_pose_anchoring_runs_into_the_keyframes_and_fades():
         s = (t - 5) / 7
         lerp[t] = (1 - s) * ric[5] + s * ric[12]
     np.testing.assert_allclose(decode.anchor_poses(still, g2)[6:12], lerp[6:12], atol=1e-12)
+
+
+def test_a_span_leaving_a_consecutive_pair_keeps_its_velocity():
+    u = np.linspace(0, 1, 11)
+    for paired in [(False, False), (True, False), (False, True), (True, True)]:
+        f = np.array([decode.ease(x, paired) for x in u])
+        assert f[0] == 0 and f[-1] == pytest.approx(1) and np.all(np.diff(f) >= 0)
+    np.testing.assert_allclose([decode.ease(x, (False, False)) for x in u], u)
+    # zero slope where a pair is, slope 1 (linear) elsewhere
+    h = 1e-6
+    assert decode.ease(h, (True, False)) / h < 1e-5 and decode.ease(h, (False, True)) / h == pytest.approx(2, abs=1e-5)
+    assert (1 - decode.ease(1 - h, (False, True))) / h < 1e-5
+    # a context of 3 frames walking +X at 4 cm/frame, then a given frame 2 m further at
+    # frame 30 and a model that stands: the first steps keep the context's pace
+    n = 31
+    raw = _raw_still(n, _pose())
+    raw[:, 4:7] = 0.0
+    given = np.zeros(n, bool)
+    given[[0, 1, 2, 30]] = True
+    raw[:3, 1] = 0.04 * np.arange(3)
+    raw[:3, 3] = 0.0
+    raw[30, 0:4] = [0.0, 2.0, 0.9, 0.0]
+    _, root, _ = decode.decode_root(raw, given)
+    steps = np.diff(root[:, 0])
+    assert steps[2] == pytest.approx(0.04, abs=0.01)  # linear would jump to 0.04 + 1.92 / 28
+    assert root[30, 0] == pytest.approx(2.0)
+    acc = np.abs(np.diff(steps[1:]))
+    assert acc.max() < 0.01
+
+
+def test_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show():
+    assert decode.travel_ratio(np.array([0.5, 0.0]), np.array([0.0, 2.0])) == pytest.approx(0.25)
+    assert decode.travel_ratio(np.array([3.0, 4.0]), np.array([0.0, 2.0])) == 1.0  # never more
+    assert decode.travel_ratio(np.zeros(2), np.zeros(2)) == 1.0
+    n = 60
+    raw = _raw_still(n, _pose())
+    raw[:, 4] = 0.0
+    raw[:, 5:7] = [0.0, 0.1]  # the model walks 10 cm per frame forward (+Z)
+    given = np.zeros(n, bool)
+    given[[10, 30]] = True
+    raw[10, 0:4] = [0.0, 0.0, 0.9, 0.0]
+    raw[30, 0:4] = [0.0, 0.5, 0.9, 0.0]  # the given frames: 0.5 m sideways in 20 frames
+    _, root, _ = decode.decode_root(raw, given)
+    # between them the steps are scaled by 0.5 / 2 and the rest spread: a straight line
+    np.testing.assert_allclose(root[10:31, 0], 0.5 * np.arange(21) / 20, atol=1e-12)
+    np.testing.assert_allclose(root[10:31, 2], 0.0, atol=1e-12)
+    # beyond them the model's steps, scaled by the same ratio
+    np.testing.assert_allclose(np.diff(root[30:, 2]), 0.025, atol=1e-12)
+    np.testing.assert_allclose(np.diff(root[:11, 2]), 0.025, atol=1e-12)
+    # given frames that stand still: beyond them the model neither walks nor turns
+    raw[:, 4] = 0.01
+    raw[30, 0:4] = raw[10, 0:4]
+    phi, root, _ = decode.decode_root(raw, given)
+    np.testing.assert_allclose(root[30:, [0, 2]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(phi[30:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(root[:11, [0, 2]], 0.0, atol=1e-12)
+    # a span without a generated frame inside (a consecutive pair) says nothing of the
+    # travel: beyond it the model walks at its own pace (after the pair's velocity fades)
+    given2 = np.zeros(n, bool)
+    given2[[10, 11]] = True
+    raw2 = _raw_still(n, _pose())
+    raw2[:, 4] = 0.0
+    raw2[:, 5:7] = [0.0, 0.1]
+    raw2[10, 0:4] = raw2[11, 0:4] = [0.0, 0.0, 0.9, 0.0]
+    _, root2, _ = decode.decode_root(raw2, given2)
+    far = np.arange(11 + decode.FADE, n - 1)
+    np.testing.assert_allclose(np.diff(root2[:, 2])[far], 0.1, atol=1e-12)
 
 
 def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():
@@ -361,4 +429,4 @@ def test_consecutive_given_frames_carry_their_velocity_into_the_generated_frames
     ric[:5] += np.arange(5)[:, None, None] * vel
     out = decode.anchor_poses(ric, given)
     e = ric[4] + vel - ric[5]
-    np.testing.assert_allclose(out[5] - ric[5], 0.9 * e, atol=1e-12)
+    np.testing.assert_allclose(out[5] - ric[5], (1 - 1 / decode.POSE_FADE_OUT) * e, atol=1e-12)

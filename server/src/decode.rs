@@ -10,9 +10,16 @@
 //!   and root linear velocity in the facing frame (dims 5..7), as HumanML3D does;
 //! - between two consecutive given frames the path is integrated forward from the
 //!   first and its mismatch at the second is spread linearly over the span (yaw first,
-//!   the shortest way round, then XZ with the corrected yaw), so the motion leaves one
+//!   the shortest way round, then XZ with the corrected yaw, eased by [`ease`] at a
+//!   given frame of a consecutive pair), so the motion leaves one
 //!   given frame and arrives at the next exactly; before the first given frame it is
 //!   integrated backwards from it, after the last forwards;
+//! - the steps between two given frames are scaled by the travel ratio
+//!   ([`travel_ratio`]: the given frames' displacement against the model's, at most 1)
+//!   before the mismatch is spread, and beyond the first (last) given frame the steps
+//!   and the turn by the ratio of the first (last) span with a generated frame inside.
+//!   On motion it does not know the model walks where the keyframes stand (the
+//!   figures are in `pmg.decode`'s docstring);
 //! - root height is a 5-frame moving mean of the HumanML3D root-height channel
 //!   (dim 7; the channel jitters from frame to frame), shifted to meet the
 //!   given frames: linear between two, held beyond the first and the last (the mismatch
@@ -21,15 +28,16 @@
 //! - with no given frame, frame 0 is at the XZ origin with yaw 0;
 //! - the root-relative pose (ric) of generated frames is smoothed over time
 //!   ([`smooth`]: the channels jitter from frame to frame), then moved by each given
-//!   frame's mismatch (its pose minus its nearest generated neighbour's), fading out over
-//!   `FADE` frames (or linearly to a nearer given frame), so that the motion runs into
-//!   each keyframe instead of jumping to it.
+//!   frame's mismatch (its pose minus its nearest generated neighbour's), linearly
+//!   between two given frames and fading out over `POSE_FADE_OUT` frames beyond the
+//!   ends, so that the motion runs into each keyframe instead of jumping to it.
 //!
 //! A given frame's velocity and height dims are not part of what it carries, so it
 //! uses those of its nearest generated neighbour (the next frame first). Two
 //! consecutive given frames (a timeline window's context, or a user's) do say how the
-//! motion moves: the generated frames next to them take that velocity over, fading out
-//! over `FADE` frames, for the root (`carry_velocity`) and the pose (`anchored_ric`). `known`
+//! motion moves: the generated frames next to them take that velocity over, for the
+//! root (`carry_velocity`, fading out over `FADE` frames, and [`ease`]) and the pose
+//! (`anchored_ric`). `known`
 //! restricts decoding to the frames obtained so far (a stage event): each maximal run
 //! of known frames is decoded on its own. Everything runs in f64 on the de-normalized
 //! f32 features.
@@ -50,8 +58,11 @@ pub const ROOT_HEIGHT: usize = 7;
 pub const HEIGHT_SMOOTH: usize = 2;
 /// First dim of ric (joints 1..21, 3 each).
 const RIC: usize = 8;
-/// Frames over which a keyframe's pose mismatch fades out (0.5 s at 20 fps).
+/// Frames over which a given pair's velocity fades out (0.5 s at 20 fps).
 pub const FADE: usize = 10;
+/// Frames over which a keyframe's pose mismatch fades out beyond the first and the last
+/// given frame (1 s at 20 fps); between two given frames it is spread over the span.
+pub const POSE_FADE_OUT: usize = 20;
 
 /// Root-relative poses (ric, joints 1..21) of one frame, f64.
 type Ric = [[f64; 3]; JOINTS - 1];
@@ -62,8 +73,8 @@ fn ric_of(raw: &[f32], t: usize) -> Ric {
 
 /// The ric of every frame with each run's generated frames smoothed ([`smooth`]), then
 /// moved by its given frames' mismatches (`pmg.decode.anchor_poses`): weight
-/// `1 - |t - a| / L` clipped at 0, `L` = `FADE` or the distance to the next / previous
-/// given frame when that is nearer.
+/// `1 - |t - a| / L` clipped at 0, `L` = the distance to the next / previous given
+/// frame, `POSE_FADE_OUT` beyond the last / first.
 fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
     let mut ric: Vec<Ric> = (0..given.len()).map(|t| ric_of(raw, t)).collect();
     for (lo, hi) in runs(known) {
@@ -98,11 +109,12 @@ fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
         for t in (lo..hi).filter(|&t| !given[t]) {
             let mut corr = [[0.0f64; 3]; JOINTS - 1];
             for (i, &a) in anchors.iter().enumerate() {
-                let after = anchors.get(i + 1).map_or(FADE, |&b| FADE.min(b - a));
+                // linear to the next / previous anchor, POSE_FADE_OUT beyond the ends
+                let after = anchors.get(i + 1).map_or(POSE_FADE_OUT, |&b| b - a);
                 let before = if i > 0 {
-                    FADE.min(a - anchors[i - 1])
+                    a - anchors[i - 1]
                 } else {
-                    FADE
+                    POSE_FADE_OUT
                 };
                 let w = if t >= a {
                     1.0 - (t - a) as f64 / after as f64
@@ -147,6 +159,33 @@ pub fn runs(mask: &[bool]) -> Vec<(usize, usize)> {
         }
     }
     out
+}
+
+/// How much of the model's travel between two given frames the given frames confirm:
+/// `|keyed| / |model|` (their XZ displacement against the model's integrated one) when
+/// the model travels further, else 1 (`pmg.decode.travel_ratio`). On motion the model
+/// does not know it walks where the keyframes stand; scaled by this, its steps keep
+/// their shape and lose the distance the keyframes do not show.
+pub fn travel_ratio(keyed: [f64; 2], model: [f64; 2]) -> f64 {
+    let (k, m) = (keyed[0].hypot(keyed[1]), model[0].hypot(model[1]));
+    if m > k {
+        k / m
+    } else {
+        1.0
+    }
+}
+
+/// The share `f(u)` of a span's XZ mismatch added at `u = (t - a) / (b - a)`: linear,
+/// except that it leaves a given frame that ends a consecutive given pair (`paired.0`)
+/// and arrives at one that starts one (`paired.1`) with zero slope, so the motion keeps
+/// the pair's velocity there (`pmg.decode.ease`).
+pub fn ease(u: f64, paired: (bool, bool)) -> f64 {
+    match paired {
+        (false, false) => u,
+        (true, false) => u * u,
+        (false, true) => u * (2.0 - u),
+        (true, true) => u * u * (3.0 - 2.0 * u),
+    }
 }
 
 /// `(vx, 0, vz) @ R_y(phi)`, XZ only.
@@ -291,12 +330,8 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
         };
         phi[a0] = at(raw, a0, 0);
         xz[a0] = [at(raw, a0, 1), at(raw, a0, 3)];
-        for t in (lo..a0).rev() {
-            // backwards from the first given frame
-            phi[t] = phi[t + 1] - 2.0 * w[t];
-            let d = step(v[t], phi[t + 1]);
-            xz[t] = [xz[t + 1][0] - d[0], xz[t + 1][1] - d[1]];
-        }
+        // the travel ratio of each span with a generated frame inside
+        let mut ratios = Vec::new();
         for pair in anchors.windows(2) {
             let (a, b) = (pair[0], pair[1]);
             let span = (b - a) as f64;
@@ -308,21 +343,45 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
             for (i, p) in phi[a + 1..=b].iter_mut().enumerate() {
                 *p += e * (i + 1) as f64 / span;
             }
-            // position, with the corrected yaw
-            for t in a + 1..=b {
-                let d = step(v[t - 1], phi[t]);
-                xz[t] = [xz[t - 1][0] + d[0], xz[t - 1][1] + d[1]];
-            }
+            // position, with the corrected yaw: integrate, scale the steps by the
+            // travel ratio, spread the rest of the mismatch
+            let integrate = |xz: &mut [[f64; 2]], r: f64| {
+                for t in a + 1..=b {
+                    let d = step(v[t - 1], phi[t]);
+                    xz[t] = [xz[t - 1][0] + r * d[0], xz[t - 1][1] + r * d[1]];
+                }
+            };
+            integrate(&mut xz, 1.0);
+            let keyed = [at(raw, b, 1) - at(raw, a, 1), at(raw, b, 3) - at(raw, a, 3)];
+            let r = travel_ratio(keyed, [xz[b][0] - xz[a][0], xz[b][1] - xz[a][1]]);
+            integrate(&mut xz, r);
             let err = [at(raw, b, 1) - xz[b][0], at(raw, b, 3) - xz[b][1]];
+            let paired = (a > lo && given[a - 1], b + 1 < hi && given[b + 1]);
             for (i, p) in xz[a + 1..=b].iter_mut().enumerate() {
-                let f = (i + 1) as f64 / span;
+                let f = ease((i + 1) as f64 / span, paired);
                 p[0] += err[0] * f;
                 p[1] += err[1] * f;
             }
+            if b - a >= 2 {
+                ratios.push(r);
+            }
+        }
+        // beyond the given frames the nearest span's ratio scales the travel and the turn
+        let (r0, r1) = (
+            ratios.first().copied().unwrap_or(1.0),
+            ratios.last().copied().unwrap_or(1.0),
+        );
+        for t in (lo..a0).rev() {
+            // backwards from the first given frame
+            phi[t] = phi[t + 1] - r0 * 2.0 * w[t];
+            let d = step(v[t], phi[t + 1]);
+            xz[t] = [xz[t + 1][0] - r0 * d[0], xz[t + 1][1] - r0 * d[1]];
         }
         for t in last + 1..hi {
             // forwards from the last given frame
-            forward(&mut phi, &mut xz, &w, &v, t);
+            phi[t] = phi[t - 1] + r1 * 2.0 * w[t - 1];
+            let d = step(v[t - 1], phi[t]);
+            xz[t] = [xz[t - 1][0] + r1 * d[0], xz[t - 1][1] + r1 * d[1]];
         }
         // height: the model's channel, shifted to meet the given frames
         let d = |a: usize| at(raw, a, 2) - h[a];
@@ -482,6 +541,58 @@ mod tests {
         // before the first and after the last given frame: integrated from it
         let d = step([0.02, 0.04], r.phi[10]);
         assert!((r.root[10][0] - (0.2 + d[0])).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show() {
+        assert!((travel_ratio([0.5, 0.0], [0.0, 2.0]) - 0.25).abs() < 1e-15);
+        assert_eq!(travel_ratio([3.0, 4.0], [0.0, 2.0]), 1.0);
+        assert_eq!(travel_ratio([0.0; 2], [0.0; 2]), 1.0);
+        let n = 40;
+        let mut raw = frames(n);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_LIN_VEL + 1, 0.1); // the model walks 10 cm/frame (+Z)
+        }
+        let mut given = vec![false; n];
+        given[10] = true;
+        given[30] = true;
+        set(&mut raw, 30, 1, 0.5); // the given frames: 0.5 m sideways in 20 frames
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        // between them a straight line; beyond them the model's steps times 0.5 / 2
+        for t in 10..=30 {
+            assert!((r.root[t][0] - 0.5 * (t - 10) as f64 / 20.0).abs() < 1e-6);
+            assert!(r.root[t][2].abs() < 1e-6, "{t}: {:?}", r.root[t]);
+        }
+        for t in (1..10).chain(31..n) {
+            assert!(
+                (r.root[t][2] - r.root[t - 1][2] - 0.025).abs() < 1e-6,
+                "{t}"
+            );
+        }
+        // given frames that stand still: beyond them the model neither walks nor turns
+        set(&mut raw, 30, 1, 0.0);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_ROT_VEL, 0.01);
+        }
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        for t in (0..=10).chain(30..n) {
+            assert!(
+                r.phi[t].abs() < 1e-9 && r.root[t][0].abs() < 1e-9 && r.root[t][2].abs() < 1e-9
+            );
+        }
+    }
+
+    #[test]
+    fn ease_keeps_a_pairs_velocity_and_is_linear_elsewhere() {
+        for paired in [(false, false), (true, false), (false, true), (true, true)] {
+            assert_eq!(ease(0.0, paired), 0.0);
+            assert!((ease(1.0, paired) - 1.0).abs() < 1e-15);
+        }
+        assert_eq!(ease(0.3, (false, false)), 0.3);
+        let h = 1e-6;
+        assert!(ease(h, (true, false)) / h < 1e-5);
+        assert!((1.0 - ease(1.0 - h, (false, true))) / h < 1e-5);
+        assert!(ease(h, (true, true)) / h < 1e-5 && (1.0 - ease(1.0 - h, (true, true))) / h < 1e-5);
     }
 
     #[test]
