@@ -71,7 +71,7 @@ import math
 import numpy as np
 
 from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
-from .smooth import smooth_poses
+from .smooth import smooth_poses, windowed
 
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
@@ -121,11 +121,8 @@ def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
     carry_velocity(raw, given, lo, hi, v)
     # the height channel jitters from frame to frame (most of the root's acceleration was
     # vertical): a centred mean over 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
-    hs = h.copy()
-    for t in range(lo, hi):
-        a, b = max(lo, t - HEIGHT_SMOOTH), min(hi, t + HEIGHT_SMOOTH + 1)
-        hs[t] = h[a:b].sum() / (b - a)
-    return w, v, hs
+    h[lo:hi] = windowed(h[lo:hi], HEIGHT_SMOOTH, np.mean)
+    return w, v, h
 
 
 def carry_velocity(raw: np.ndarray, given: np.ndarray, lo: int, hi: int, v: np.ndarray) -> None:

@@ -56,6 +56,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from pmg import motion as M
+from pmg.floor import FEET
 
 __all__ = [
     "FORMAT",
@@ -284,7 +285,7 @@ def wrist_lift(joints, left: int = LEFT_WRIST, right: int = RIGHT_WRIST) -> tupl
 
 PLANT_HEIGHT = 0.05  # m: a foot joint below this height in two consecutive frames is planted
 SLIDE_SPEED = 0.5  # m/s: a planted foot moving faster than this is sliding
-LOW_FOOT_JOINTS = (7, 8, 10, 11)  # ankles and feet: the lowest of them is where the motion meets the floor
+LOW_FOOT_JOINTS = FEET  # ankles and feet: the lowest of them is where the motion meets the floor (pmg.floor's)
 BONES = tuple((M.PARENTS[j], j) for j in range(1, M.NUM_JOINTS))  # 21 bones, parent -> joint
 WALK_PROMPT = "a person walks forward"
 TRAVEL_RANGE = (3.0, 12.0)  # m: what the issue wants of a 120-frame WALK_PROMPT

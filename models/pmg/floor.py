@@ -29,6 +29,7 @@ from __future__ import annotations
 import numpy as np
 
 from .decode import FADE
+from .smooth import windowed
 
 FEET = (7, 8, 10, 11)  # ankles and balls of the feet
 WINDOW = 5  # frames each side of the lift's running maximum and mean
@@ -43,11 +44,6 @@ def floor_level(keyframes: np.ndarray) -> float:
     return min(0.0, float(keyframes[:, FEET, 1].min()))
 
 
-def _running(x: np.ndarray, reduce) -> np.ndarray:
-    n = len(x)
-    return np.array([reduce(x[max(0, t - WINDOW):min(n, t + WINDOW + 1)]) for t in range(n)])
-
-
 def lift(joints: np.ndarray, given: np.ndarray, floor: float) -> np.ndarray:
     """Joints [n, 22, 3] of one run with the body raised where a foot is below
     ``floor``; given frames (weight 0) are not moved."""
@@ -55,7 +51,7 @@ def lift(joints: np.ndarray, given: np.ndarray, floor: float) -> np.ndarray:
     given = np.asarray(given, dtype=bool)
     n = len(p)
     sink = np.maximum(0.0, floor - p[:, FEET, 1].min(axis=1))
-    up = _running(_running(sink, np.max), np.mean)
+    up = windowed(windowed(sink, WINDOW, np.max), WINDOW, np.mean)
     anchors = np.nonzero(given)[0]
     if len(anchors):
         dist = np.abs(np.arange(n)[:, None] - anchors[None, :]).min(axis=1)

@@ -23,6 +23,15 @@ SIGMA = 1.0  # frames (50 ms at 20 fps)
 RADIUS = 3  # frames each side: ceil(3 SIGMA)
 
 
+def windowed(x: np.ndarray, radius: int, reduce) -> np.ndarray:
+    """Each frame's ``reduce`` (np.max, np.mean, ...) of ``x`` [n] over the frames within
+    ``radius`` of it, the window cut at the ends (the decoded root height's moving mean,
+    ``pmg.floor``'s running maximum and mean)."""
+    x = np.asarray(x, dtype=np.float64)
+    n = len(x)
+    return np.array([reduce(x[max(0, t - radius):min(n, t + radius + 1)]) for t in range(n)])
+
+
 def weights() -> np.ndarray:
     """The kernel for offsets -RADIUS..RADIUS (not normalized)."""
     k = np.arange(-RADIUS, RADIUS + 1, dtype=np.float64)

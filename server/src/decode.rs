@@ -249,14 +249,8 @@ fn root_channels(
     carry_velocity(raw, given, lo, hi, &mut v);
     // the height channel jitters from frame to frame: a centred mean over
     // 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
-    let raw_h = h.clone();
-    for (t, ht) in h.iter_mut().enumerate().take(hi).skip(lo) {
-        let (a, b) = (
-            t.saturating_sub(HEIGHT_SMOOTH).max(lo),
-            (t + HEIGHT_SMOOTH + 1).min(hi),
-        );
-        *ht = raw_h[a..b].iter().sum::<f64>() / (b - a) as f64;
-    }
+    let hs = smooth::windowed(&h[lo..hi], HEIGHT_SMOOTH, smooth::mean);
+    h[lo..hi].copy_from_slice(&hs);
     (w, v, h)
 }
 

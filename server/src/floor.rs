@@ -22,6 +22,7 @@
 //! lock, which pins feet in XZ at the heights this leaves.
 
 use crate::decode::{Joints, FADE};
+use crate::smooth::{self, windowed};
 
 /// The ankles and balls of the feet.
 pub const FEET: [usize; 4] = [7, 8, 10, 11];
@@ -38,14 +39,6 @@ pub fn floor_level<'a>(keyframes: impl IntoIterator<Item = &'a Joints>) -> f64 {
     keyframes.into_iter().map(lowest_foot).fold(0.0, f64::min)
 }
 
-/// Each frame's reduction (`f`) of `x` over the frames within `WINDOW` of it.
-fn running(x: &[f64], f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
-    let n = x.len();
-    (0..n)
-        .map(|t| f(&x[t.saturating_sub(WINDOW)..(t + WINDOW + 1).min(n)]))
-        .collect()
-}
-
 /// Raises the joints of one run where a foot is below `floor`; given frames (weight
 /// 0) do not move.
 pub fn lift(joints: &mut [Joints], given: &[bool], floor: f64) {
@@ -53,10 +46,10 @@ pub fn lift(joints: &mut [Joints], given: &[bool], floor: f64) {
         .iter()
         .map(|p| (floor - lowest_foot(p)).max(0.0))
         .collect();
-    let envelope = running(&sink, |w| {
+    let envelope = windowed(&sink, WINDOW, |w| {
         w.iter().copied().fold(f64::NEG_INFINITY, f64::max)
     });
-    let up = running(&envelope, |w| w.iter().sum::<f64>() / w.len() as f64);
+    let up = windowed(&envelope, WINDOW, smooth::mean);
     let anchors: Vec<usize> = (0..given.len()).filter(|&t| given[t]).collect();
     for (t, p) in joints.iter_mut().enumerate() {
         let fade = anchors

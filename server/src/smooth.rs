@@ -15,6 +15,21 @@ pub const SIGMA: f64 = 1.0;
 /// Frames each side of the kernel: `ceil(3 SIGMA)`.
 pub const RADIUS: usize = 3;
 
+/// Each frame's reduction (`f`) of `x` over the frames within `radius` of it, the window
+/// cut at the ends (the decoded root height's moving mean, [`floor`](crate::floor)'s
+/// running maximum and mean; `pmg.smooth.windowed`).
+pub fn windowed(x: &[f64], radius: usize, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
+    let n = x.len();
+    (0..n)
+        .map(|t| f(&x[t.saturating_sub(radius)..(t + radius + 1).min(n)]))
+        .collect()
+}
+
+/// The mean of a window (for [`windowed`]).
+pub fn mean(w: &[f64]) -> f64 {
+    w.iter().sum::<f64>() / w.len() as f64
+}
+
 /// The kernel for offsets `-RADIUS..=RADIUS` (not normalized).
 pub fn weights() -> [f64; 2 * RADIUS + 1] {
     std::array::from_fn(|i| {
