@@ -1,10 +1,15 @@
-"""Foot locking: a foot the model says is in contact stays where it was planted.
+"""Foot locking: a foot in contact with the floor stays where it was planted.
 
 The model's foot-contact channels (267 dims 263:267: left ankle, left foot, right ankle,
 right foot, 1 = contact) mark when a joint is on the floor; the positions it outputs
 still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
 
-1. contact spans: maximal runs of frames whose channel is > 0.5;
+1. contact spans: maximal runs of frames in contact (``contacts``): the joint's channel
+   is > 0.5, or the joint is within the bundle's contact height of the floor, the rule
+   that labels the given frames' contacts (``pmg.motion.keyframe_raw267``). Why the
+   height: the channel alone leaves a foot that skims the floor unlocked, and on clips
+   the model never saw that was most of the slide (a foot under 5 cm with the channel
+   off: 10% of the planted pairs, at 1.5 m/s);
 2. each span pins the joint's XZ at one point: the position at the span's given frame
    when it holds one (so a keyframe is never moved), else the joint's mean XZ over the
    span. Heights are left as they are. A pin the leg cannot reach from the hip at some
@@ -34,6 +39,7 @@ from __future__ import annotations
 import numpy as np
 
 from .decode import runs
+from .motion import FOOT_CONTACT_JOINTS
 
 BLEND = 3  # frames over which a lock blends in before a span and out after it
 CONTACT_ON = 0.5
@@ -118,9 +124,18 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, target: np.ndarray, l1: float
     return hip + a * u + h * kp, hip + d * u
 
 
+def contacts(channels: np.ndarray, joints: np.ndarray, floor: float, contact_height) -> np.ndarray:
+    """Contact [N, 4] (1.0 or the channel) of the 4 foot joints (step 1): the raw contact
+    ``channels`` [N, 4], raised to 1 where the joint of ``joints`` [N, 22, 3] is less than
+    ``contact_height`` [4] above ``floor``."""
+    channels = np.asarray(channels, dtype=np.float64)
+    heights = np.asarray(joints, dtype=np.float64)[:, list(FOOT_CONTACT_JOINTS), 1] - floor
+    return np.where(heights < np.asarray(contact_height, dtype=np.float64), 1.0, channels)
+
+
 def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, lengths: np.ndarray) -> np.ndarray:
-    """Joints [N, 22, 3] with the feet locked (module doc). ``contact`` [N, 4] the raw
-    contact channels, ``given`` bool [N], ``lengths`` [N, 22] the bone lengths."""
+    """Joints [N, 22, 3] with the feet locked (module doc). ``contact`` [N, 4] from
+    ``contacts``, ``given`` bool [N], ``lengths`` [N, 22] the bone lengths."""
     out = np.array(joints, dtype=np.float64, copy=True)
     contact = np.asarray(contact, dtype=np.float64)
     given = np.asarray(given, dtype=bool)

@@ -6,7 +6,8 @@ order (docs/contract.md section 7).
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.floor``: the body lifted where a foot is below the floor;
-4. ``pmg.footlock``: feet pinned while the contact channels say so (``foot_lock``);
+4. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
+   joint within the bundle's contact height of the floor (``foot_lock``);
 5. given frames are set to the given poses exactly (the stages above reproduce them to
    round-off; this makes it exact);
 6. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from . import decode, floor, footlock, skeleton
-from .motion import PMG_CONTACT, CanonicalTransform, output_placement
+from .motion import DEFAULT_CONTACT_HEIGHT, PMG_CONTACT, CanonicalTransform, output_placement
 
 
 @dataclass
@@ -32,13 +33,14 @@ class Output:
 
 
 def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None,
-                     foot_lock: bool = True) -> np.ndarray:
+                     foot_lock: bool = True, contact_height=DEFAULT_CONTACT_HEIGHT) -> np.ndarray:
     """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-5);
-    rows outside ``known`` are 0."""
-    return _canonical(raw, given, known, foot_lock)[0]
+    rows outside ``known`` are 0. ``contact_height``: the bundle's (manifest keyframe
+    section)."""
+    return _canonical(raw, given, known, foot_lock, contact_height)[0]
 
 
-def _canonical(raw, given, known, foot_lock) -> tuple[np.ndarray, np.ndarray]:
+def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray, np.ndarray]:
     """(canonical joints [N, 22, 3], offsets [N, 22, 3]), float64."""
     raw = np.asarray(raw, dtype=np.float64)
     n = len(raw)
@@ -53,7 +55,8 @@ def _canonical(raw, given, known, foot_lock) -> tuple[np.ndarray, np.ndarray]:
         p, _ = skeleton.rebuild(decoded[lo:hi], offsets[lo:hi])
         p = floor.lift(p, given[lo:hi], level)
         if foot_lock:
-            p = footlock.lock_feet(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi])
+            contact = footlock.contacts(raw[lo:hi, PMG_CONTACT], p, level, contact_height)
+            p = footlock.lock_feet(p, contact, given[lo:hi], lengths[lo:hi])
         out[lo:hi] = p
     out[given] = decoded[given]
     return out, offsets
@@ -61,12 +64,13 @@ def _canonical(raw, given, known, foot_lock) -> tuple[np.ndarray, np.ndarray]:
 
 def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
            known: np.ndarray | None = None, foot_lock: bool = True,
+           contact_height=DEFAULT_CONTACT_HEIGHT,
            placement: CanonicalTransform | None = None) -> Output:
     """World joints and rotations of raw canonical features [N, 267]. ``transform`` is the
     keyframes' canonical transform; ``placement`` (when known, e.g. from an earlier stage)
     overrides the one derived here (with no given frame it is fixed by frame 0)."""
     given = np.asarray(given, dtype=bool)
-    canon, offsets = _canonical(raw, given, known, foot_lock)
+    canon, offsets = _canonical(raw, given, known, foot_lock, contact_height)
     if placement is None:
         placement = output_placement(transform, bool(given.any()), canon[0].astype(np.float32))
     world = placement.invert(canon).astype(np.float64)

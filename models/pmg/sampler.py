@@ -372,13 +372,13 @@ def generate_with(
     res = sample_with(runner, text, n_frames, frames, values, stages, steps, guidance, noise, generator)
     raw = (res.features * std + mean).astype(np.float32)
     given = res.stage_of_frame == 0
-    out = output(raw, given, transform, foot_lock=foot_lock)
+    out = output(raw, given, transform, foot_lock=foot_lock, contact_height=contact_height)
     # what each stage event carries: the same output stages on the frames obtained so far
     # (the last stage knows every frame: its event carries the final joints, not run again)
     stage_joints = [
         (out if k == res.n_stages else
          output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
-                placement=out.placement)).joints[res.stage_of_frame == k]
+                contact_height=contact_height, placement=out.placement)).joints[res.stage_of_frame == k]
         for k in range(1, res.n_stages + 1)
     ]
     return GenerateResult(joints=out.joints, raw=raw, sample=res, transform=out.placement, rotations=out.rotations,

@@ -199,6 +199,29 @@ def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
     np.testing.assert_array_equal(out[0], joints[0])  # beyond the blend: untouched
 
 
+def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
+    h = (0.12, 0.05, 0.12, 0.05)
+    level = -0.1
+    pose = _pose()
+    # left ankle 11 cm, left ball 4 cm, right ankle 13 cm, right ball 6 cm above the floor
+    for j, y in ((7, 0.11), (10, 0.04), (8, 0.13), (11, 0.06)):
+        pose[j, 1] = level + y
+    channels = np.array([[0.2, 0.3, 0.4, 0.7]])
+    np.testing.assert_array_equal(footlock.contacts(channels, pose[None], level, h), [[1.0, 1.0, 0.4, 0.7]])
+    high = pose.copy()
+    high[:, 1] += 1.0  # 1 m up: only the channels count
+    np.testing.assert_array_equal(footlock.contacts(channels, high[None], level, h), channels)
+    # a foot that skims the floor with its channel off is pinned like a planted one
+    n = 12
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += 0.005 * np.arange(n)[:, None]  # the body slides 5 mm per frame
+    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+    contact = footlock.contacts(np.zeros((n, 4)), joints, level, h)
+    out = footlock.lock_feet(joints, contact, np.zeros(n, bool), lens)
+    assert np.ptp(out[:, 10, 0]) < 1e-3 < 0.05 < np.ptp(joints[:, 10, 0])  # held to the leg's reach
+    np.testing.assert_array_equal(out[:, 11], joints[:, 11])  # 6 cm up, channel 0.7: free
+
+
 def test_output_meets_keyframes_and_is_rigid():
     joints, _ = synth_clip("walk", 40, np.random.default_rng(4))
     n = 40

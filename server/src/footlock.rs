@@ -5,7 +5,10 @@
 //! The model's foot-contact channels (dims 263..267: left ankle, left foot, right
 //! ankle, right foot; 1 = contact) mark when a joint is on the floor, yet the positions
 //! it outputs still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
-//! contact spans are the runs of frames whose channel is > [`CONTACT_ON`]; each span
+//! contact spans are the runs of frames in contact ([`contacts`]: the channel is >
+//! [`CONTACT_ON`], or the joint is within the bundle's contact height of the floor, the
+//! rule that labels the given frames' contacts; the channel alone left feet that skim
+//! the floor unlocked, most of the slide on clips the model never saw); each span
 //! pins the joint's XZ at its position at the span's first given frame (so a keyframe
 //! never moves), else at its mean over the span. A pin the leg cannot reach from the
 //! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
@@ -24,6 +27,7 @@
 //! (default true) turns this stage off.
 
 use crate::decode::{runs, Joints};
+use crate::motion::CONTACT_JOINTS;
 use crate::skeleton::{add, dot, norm, scale, sub, Lengths};
 
 /// Frames over which a lock blends in before a span and out after it.
@@ -168,8 +172,32 @@ pub fn two_bone_ik(
     )
 }
 
-/// Joints with the feet locked (module doc). `contact[t]`: the 4 raw contact channels
-/// of frame t; `lengths[t]`: its bone lengths (those of its offsets,
+/// Contact of the 4 foot joints per frame (1.0 or the channel): the raw contact
+/// `channels`, raised to 1 where the joint of `joints` is less than `contact_height`
+/// above `floor` (`pmg.footlock.contacts`).
+pub fn contacts(
+    channels: &[[f64; 4]],
+    joints: &[Joints],
+    floor: f64,
+    contact_height: &[f32; 4],
+) -> Vec<[f64; 4]> {
+    channels
+        .iter()
+        .zip(joints)
+        .map(|(c, p)| {
+            std::array::from_fn(|i| {
+                if p[CONTACT_JOINTS[i]][1] - floor < contact_height[i] as f64 {
+                    1.0
+                } else {
+                    c[i]
+                }
+            })
+        })
+        .collect()
+}
+
+/// Joints with the feet locked (module doc). `contact[t]`: the 4 contacts of frame t
+/// ([`contacts`]); `lengths[t]`: its bone lengths (those of its offsets,
 /// [`skeleton::bone_lengths`](crate::skeleton::bone_lengths)).
 pub fn lock_feet(
     joints: &[Joints],
@@ -349,5 +377,26 @@ mod tests {
         // no contact anywhere: nothing moves
         let none = lock_feet(&joints, &vec![[0.0; 4]; n], &given, &lens);
         assert_eq!(none, joints);
+    }
+
+    #[test]
+    fn a_joint_near_the_floor_is_in_contact_whatever_its_channel() {
+        let h = [0.12f32, 0.05, 0.12, 0.05];
+        let floor = -0.1;
+        let mut p = bent_pose([0.0, 0.95, 0.0]);
+        // left ankle 11 cm, left ball 4 cm, right ankle 13 cm, right ball 6 cm above
+        for (j, y) in [(7usize, 0.11), (10, 0.04), (8, 0.13), (11, 0.06)] {
+            p[j][1] = floor + y;
+        }
+        let c = contacts(&[[0.2, 0.3, 0.4, 0.7]], &[p], floor, &h);
+        assert_eq!(c, vec![[1.0, 1.0, 0.4, 0.7]]);
+        // the same pose 1 m higher: only the channels count
+        for q in p.iter_mut() {
+            q[1] += 1.0;
+        }
+        assert_eq!(
+            contacts(&[[0.2, 0.3, 0.4, 0.7]], &[p], floor, &h),
+            vec![[0.2, 0.3, 0.4, 0.7]]
+        );
     }
 }

@@ -61,7 +61,7 @@ const fn given_mask() -> [bool; FEATURE_DIM] {
 const RIC: usize = 8;
 /// Foot contact dims start; joints in the order of the contract: L ankle, L toe, R ankle, R toe.
 const CONTACTS: usize = 263;
-const CONTACT_JOINTS: [usize; 4] = [7, 10, 8, 11];
+pub const CONTACT_JOINTS: [usize; 4] = [7, 10, 8, 11];
 /// Face direction joints: r_hip, l_hip, r_shoulder, l_shoulder.
 const FACE: [usize; 4] = [2, 1, 17, 16];
 

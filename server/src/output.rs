@@ -7,8 +7,9 @@
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
 //! 3. [`floor`](crate::floor): the body lifted where a foot is below the floor;
-//! 4. [`footlock`](crate::footlock): feet pinned while the contact channels say so
-//!    (the request's `foot_lock`), on the bone lengths of those offsets;
+//! 4. [`footlock`](crate::footlock): feet pinned while in contact: the contact
+//!    channels, or a foot joint within the bundle's contact height of the floor (the
+//!    request's `foot_lock`), on the bone lengths of those offsets;
 //! 5. given frames set to the given poses exactly (the stages above reproduce them to
 //!    round-off; this makes it exact);
 //! 6. the placement ([`Canonical::placement`]) to world space, and the rotations of the
@@ -44,14 +45,16 @@ pub struct Output {
 }
 
 /// Canonical joints (stages 1-5) of raw (de-normalized) features `[n * 267]`; `given`
-/// marks the given frames, `known` the frames to process (frames outside are 0).
+/// marks the given frames, `known` the frames to process (frames outside are 0);
+/// `contact_height` is the bundle's (manifest `keyframe.contact_height`).
 pub fn canonical_joints(
     raw: &[f32],
     given: &[bool],
     known: &[bool],
     foot_lock: bool,
+    contact_height: &[f32; 4],
 ) -> Vec<Joints> {
-    canonical(raw, given, known, foot_lock).0
+    canonical(raw, given, known, foot_lock, contact_height).0
 }
 
 /// `(canonical joints, offsets)` per frame: [`canonical_joints`] and the skeleton it
@@ -61,6 +64,7 @@ fn canonical(
     given: &[bool],
     known: &[bool],
     foot_lock: bool,
+    contact_height: &[f32; 4],
 ) -> (Vec<Joints>, Vec<skeleton::Offsets>) {
     let n = given.len();
     let decoded = decode::decode_joints(raw, given, known);
@@ -78,12 +82,13 @@ fn canonical(
             .collect();
         floor::lift(&mut rigid, &given[lo..hi], level);
         let run = if foot_lock {
-            let contact: Vec<[f64; 4]> = (lo..hi)
+            let channels: Vec<[f64; 4]> = (lo..hi)
                 .map(|t| {
                     let f = &raw[t * FEATURE_DIM + CONTACTS..t * FEATURE_DIM + CONTACTS + 4];
                     std::array::from_fn(|i| f[i] as f64)
                 })
                 .collect();
+            let contact = footlock::contacts(&channels, &rigid, level, contact_height);
             footlock::lock_feet(&rigid, &contact, &given[lo..hi], &lengths[lo..hi])
         } else {
             rigid
@@ -116,9 +121,10 @@ pub fn output(
     known: &[bool],
     transform: &Canonical,
     foot_lock: bool,
+    contact_height: &[f32; 4],
     placement: Option<Canonical>,
 ) -> Output {
-    let (canon, offsets) = canonical(raw, given, known, foot_lock);
+    let (canon, offsets) = canonical(raw, given, known, foot_lock, contact_height);
     let placement = placement.unwrap_or_else(|| {
         // the first frame as the f32 joints it would be returned as
         let first = canon.first().map(|p| to_f64(&to_f32(p)));
@@ -161,6 +167,9 @@ mod tests {
         bone_lengths, forward_kinematics, pose_bone_lengths, skeleton_offsets, REFERENCE_SKELETON,
     };
 
+    /// The default bundle's contact heights (ankle, ball of the foot, per side).
+    const H: [f32; 4] = [0.12, 0.05, 0.12, 0.05];
+
     /// Raw features of `n` frames walking +Z at 3 cm/frame with the reference skeleton,
     /// its ric the pose's, contacts off; the given frames carry only their given dims.
     fn walk(n: usize, given: &[usize]) -> (Vec<f32>, Vec<Joints>) {
@@ -200,8 +209,9 @@ mod tests {
             shift_x: 1.0,
             shift_z: -2.0,
         };
+        // contact heights 0: with the channels off no foot is locked, every frame is the walk's
         for foot_lock in [true, false] {
-            let out = output(&raw, &given, &[true; 20], &t, foot_lock, None);
+            let out = output(&raw, &given, &[true; 20], &t, foot_lock, &[0.0; 4], None);
             assert_eq!(out.placement, t, "with keyframes, their transform");
             for (f, pose) in poses.iter().enumerate() {
                 let want: Pose = to_f32(&std::array::from_fn(|j| t.to_world(pose[j])));
@@ -244,6 +254,7 @@ mod tests {
             &[true; 8],
             &Canonical::IDENTITY,
             true,
+            &H,
             None,
         );
         let root = out.joints[0][0];
@@ -263,8 +274,8 @@ mod tests {
         let given: Vec<bool> = (0..n).map(|t| t == 2).collect();
         let known: Vec<bool> = (0..n).map(|t| !(5..9).contains(&t)).collect();
         let t = Canonical::IDENTITY;
-        let part = output(&raw, &given, &known, &t, true, Some(t));
-        let full = output(&raw, &given, &[true; 12], &t, true, Some(t));
+        let part = output(&raw, &given, &known, &t, true, &H, Some(t));
+        let full = output(&raw, &given, &[true; 12], &t, true, &H, Some(t));
         assert_eq!(part.joints[6], [[0.0; 3]; JOINTS]);
         assert_eq!(part.rotations[6], [[1.0, 0.0, 0.0, 0.0]; JOINTS]);
         // frames 0..5 lie on the run that holds the given frame: as in the full motion

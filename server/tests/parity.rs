@@ -236,8 +236,9 @@ fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
         &bundle.manifest.keyframe.contact_height,
     );
     let t = &enc.canonical;
-    let locked = output::output(&raw, &given, &all, t, true, None);
-    let unlocked = output::output(&raw, &given, &all, t, false, None);
+    let h = &bundle.manifest.keyframe.contact_height;
+    let locked = output::output(&raw, &given, &all, t, true, h, None);
+    let unlocked = output::output(&raw, &given, &all, t, false, h, None);
     let mut e = OutputErrors {
         joints: max_abs(
             &flat_joints(&locked.joints),
@@ -255,7 +256,7 @@ fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
     };
     for (k, want) in golden_stage_joints(c).iter().enumerate() {
         let known: Vec<bool> = sof.iter().map(|&s| s <= k + 1).collect();
-        let out = output::output(&raw, &given, &known, t, true, Some(locked.placement));
+        let out = output::output(&raw, &given, &known, t, true, h, Some(locked.placement));
         let frames: Vec<Pose> = (0..sof.len())
             .filter(|&fr| sof[fr] == k + 1)
             .map(|fr| out.joints[fr])

@@ -603,6 +603,7 @@ impl Job {
             &known,
             &self.enc.canonical,
             self.req.foot_lock,
+            &self.bundle.manifest.keyframe.contact_height,
             None,
         )
     }
