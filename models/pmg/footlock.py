@@ -10,9 +10,12 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    height: the channel alone leaves a foot that skims the floor unlocked, and on clips
    the model never saw that was most of the slide (a foot under 5 cm with the channel
    off: 10% of the planted pairs, at 1.5 m/s);
-2. each span pins the joint's XZ at one point: the position at the span's given frame
-   when it holds one (so a keyframe is never moved), else the joint's mean XZ over the
-   span. Heights are left as they are. A pin the leg cannot reach from the hip at some
+2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
+   given frame; else at the given frames' positions (so a keyframe is never moved),
+   held before the first and after the last and moving linearly from one to the next
+   (a keyframe is a pose of the user's take: where its feet stand is fact, and with
+   one pin the foot jumped to each later keyframe and back). Heights are left as they
+   are. A pin the leg cannot reach from the hip at some
    frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
    ball of the foot) ends the span before k, and the rest of it is a new span from k +
    2 BLEND (so the foot blends out of the first pin and into the next; when k is the
@@ -48,10 +51,15 @@ LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
 REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
 
 
-def _pin(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
-    """A span's pin: the XZ at its first given frame, else the mean XZ over it."""
+def _pins(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """A span's pin per frame [hi - lo, 2]: the mean XZ over the span when it holds no
+    given frame; else the given frames' XZ, held before the first and after the last and
+    linear between two of them."""
     g = [t for t in range(lo, hi) if given[t]]
-    return p[g[0], [0, 2]] if g else p[lo:hi][:, [0, 2]].mean(axis=0)
+    if not g:
+        return np.repeat(p[lo:hi][:, [0, 2]].mean(axis=0)[None], hi - lo, axis=0)
+    t = np.arange(lo, hi)
+    return np.stack([np.interp(t, g, p[g, c]) for c in (0, 2)], axis=-1)
 
 
 def spans(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray, reach: np.ndarray
@@ -67,9 +75,9 @@ def spans(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray
         lo, hi = todo.pop()
         if lo >= hi:
             continue
-        pin = _pin(p, given, lo, hi)
+        pin = _pins(p, given, lo, hi)
         far = [t for t in range(lo, hi)
-               if np.linalg.norm(np.array([pin[0], p[t, 1], pin[1]]) - hip[t], axis=-1) > reach[t]]
+               if np.linalg.norm(np.array([pin[t - lo, 0], p[t, 1], pin[t - lo, 1]]) - hip[t]) > reach[t]]
         if not far:
             out.append((lo, hi, pin))
         else:  # out of reach already at its first frame: the span is too long, halve it
@@ -93,7 +101,7 @@ def lock_targets(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.
             if d < dist[t]:
                 dist[t] = d
                 w[t] = 1.0 - d / (BLEND + 1)
-                pin[t] = target
+                pin[t] = target[min(max(t - lo, 0), hi - lo - 1)]
     w[given] = 0.0
     disp = w[:, None] * (pin - p[:, [0, 2]])
     disp[w == 0] = 0.0

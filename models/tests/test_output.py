@@ -222,6 +222,22 @@ def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
     np.testing.assert_array_equal(out[:, 11], joints[:, 11])  # 6 cm up, channel 0.7: free
 
 
+def test_a_span_with_several_given_frames_runs_from_one_to_the_next():
+    n = 12
+    p = np.zeros((n, 3))
+    p[:, 0] = 0.1 * np.arange(n)
+    p[:, 1] = 0.05
+    contact = np.zeros(n)
+    contact[2:10] = 1.0
+    given = np.zeros(n, bool)
+    given[[3, 8]] = True
+    w, d = footlock.lock_targets(p, contact, given, np.tile([0.5, 0.9, 0.0], (n, 1)), np.ones(n))
+    assert w[2] == w[4] == w[9] == 1.0 and w[3] == w[8] == 0.0 and w[11] == 0.5
+    # held at frame 3's x (0.3) before it, linear to frame 8's (0.8), held after it
+    for t, pin in ((2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8), (11, 0.8)):
+        assert p[t, 0] + d[t, 0] / w[t] == pytest.approx(pin, abs=1e-12), t
+
+
 def test_output_meets_keyframes_and_is_rigid():
     joints, _ = synth_clip("walk", 40, np.random.default_rng(4))
     n = 40

@@ -9,8 +9,9 @@
 //! [`CONTACT_ON`], or the joint is within the bundle's contact height of the floor, the
 //! rule that labels the given frames' contacts; the channel alone left feet that skim
 //! the floor unlocked, most of the slide on clips the model never saw); each span
-//! pins the joint's XZ at its position at the span's first given frame (so a keyframe
-//! never moves), else at its mean over the span. A pin the leg cannot reach from the
+//! pins the joint's XZ at its mean over the span, or, when the span holds given
+//! frames, at their positions (so a keyframe never moves): held before the first and
+//! after the last, linear from one to the next. A pin the leg cannot reach from the
 //! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
 //! foot bone for the ball of the foot) ends the span before k, and the rest becomes a
 //! new span from k + 2 [`BLEND`] (a span out of reach at its first frame is halved):
@@ -40,31 +41,45 @@ pub const REACH: f64 = 1.0 - 1e-6;
 pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
     [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
 
-/// A span's pin: the XZ at its first given frame, else the mean XZ over it.
-fn pin_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> [f64; 2] {
-    match (lo..hi).find(|&t| given[t]) {
-        Some(g) => [p[g][0], p[g][2]],
-        None => {
-            let (sx, sz) = p[lo..hi]
-                .iter()
-                .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
-            let k = (hi - lo) as f64;
-            [sx / k, sz / k]
-        }
+/// A span's pin per frame (`pmg.footlock._pins`): the mean XZ over the span when it
+/// holds no given frame; else the given frames' XZ, held before the first and after the
+/// last and linear between two of them.
+fn pins_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> Vec<[f64; 2]> {
+    let xz = |t: usize| [p[t][0], p[t][2]];
+    let g: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
+    if g.is_empty() {
+        let (sx, sz) = p[lo..hi]
+            .iter()
+            .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
+        let k = (hi - lo) as f64;
+        return vec![[sx / k, sz / k]; hi - lo];
     }
+    (lo..hi)
+        .map(|t| match g.iter().position(|&f| f > t) {
+            Some(0) => xz(g[0]),
+            None => xz(g[g.len() - 1]),
+            Some(i) => {
+                let (a, b) = (xz(g[i - 1]), xz(g[i]));
+                let d = (g[i] - g[i - 1]) as f64;
+                let s = (t - g[i - 1]) as f64;
+                [(b[0] - a[0]) / d * s + a[0], (b[1] - a[1]) / d * s + a[1]]
+            }
+        })
+        .collect()
 }
 
-/// `(lo, hi, pin)` of every contact span of one joint's track, in frame order, cut
-/// where the pin is out of the leg's reach from the hip (`pmg.footlock.spans`): at the
-/// first such frame k the span lo..hi becomes lo..k and k + 2 BLEND..hi (k = the
-/// middle frame when it is lo), each part checked again with its own pin.
+/// `(lo, hi, pins)` of every contact span of one joint's track, in frame order (pins:
+/// one per frame lo..hi), cut where the pin is out of the leg's reach from the hip
+/// (`pmg.footlock.spans`): at the first such frame k the span lo..hi becomes lo..k and
+/// k + 2 BLEND..hi (k = the middle frame when it is lo), each part checked again with
+/// its own pins.
 pub fn spans(
     p: &[[f64; 3]],
     contact: &[f64],
     given: &[bool],
     hip: &[[f64; 3]],
     reach: &[f64],
-) -> Vec<(usize, usize, [f64; 2])> {
+) -> Vec<(usize, usize, Vec<[f64; 2]>)> {
     let on: Vec<bool> = contact.iter().map(|&c| c > CONTACT_ON).collect();
     let mut todo: Vec<(usize, usize)> = runs(&on).into_iter().rev().collect();
     let mut out = Vec::new();
@@ -72,8 +87,11 @@ pub fn spans(
         if lo >= hi {
             continue;
         }
-        let pin = pin_of(p, given, lo, hi);
-        let far = (lo..hi).find(|&t| norm(sub([pin[0], p[t][1], pin[1]], hip[t])) > reach[t]);
+        let pin = pins_of(p, given, lo, hi);
+        let far = (lo..hi).find(|&t| {
+            let q = pin[t - lo];
+            norm(sub([q[0], p[t][1], q[1]], hip[t])) > reach[t]
+        });
         match far {
             None => out.push((lo, hi, pin)),
             Some(k) => {
@@ -101,7 +119,7 @@ pub fn lock_targets(
     let mut w = vec![0.0f64; n];
     let mut pin = vec![[0.0f64; 2]; n];
     let mut dist = vec![usize::MAX; n]; // distance (frames) to the span that set w
-    for (lo, hi, target) in spans(p, contact, given, hip, reach) {
+    for (lo, hi, targets) in spans(p, contact, given, hip, reach) {
         for t in lo.saturating_sub(BLEND)..(hi + BLEND).min(n) {
             let d = if t < lo {
                 lo - t
@@ -113,7 +131,7 @@ pub fn lock_targets(
             if d < dist[t] {
                 dist[t] = d;
                 w[t] = 1.0 - d as f64 / (BLEND + 1) as f64;
-                pin[t] = target;
+                pin[t] = targets[t.clamp(lo, hi - 1) - lo];
             }
         }
     }
@@ -304,6 +322,17 @@ mod tests {
         assert_eq!(d[5], [0.0, 0.0]);
         assert!((p[4][0] + d[4][0] - 0.5).abs() < 1e-12);
         assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
+        // two given frames in one span: held before the first and after the last,
+        // linear between them (x = 0.3 at frame 3, 0.8 at frame 8)
+        contact[2..10].fill(1.0);
+        given[5] = false;
+        given[3] = true;
+        given[8] = true;
+        let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
+        for (t, pin) in [(2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8), (11, 0.8)] {
+            // d = w (pin - p)
+            assert!((p[t][0] + d[t][0] / w[t] - pin).abs() < 1e-12, "{t}");
+        }
     }
 
     #[test]
@@ -318,8 +347,9 @@ mod tests {
         let reach = vec![0.95; n];
         let s = spans(&p, &contact, &given, &hip, &reach);
         assert!(s.len() > 2, "{s:?}");
-        for &(lo, hi, pin) in &s {
-            for t in lo..hi {
+        for (lo, hi, pins) in &s {
+            for t in *lo..*hi {
+                let pin = pins[t - lo];
                 let d = norm(sub([pin[0], p[t][1], pin[1]], hip[t]));
                 assert!(
                     d <= reach[t],
