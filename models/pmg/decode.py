@@ -26,9 +26,15 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4). On the Bandai test takes: 18.1
   to 16.2 cm at 2 given frames, 8.7 to 8.0 at 4. Scaling the turn beyond the ends too,
   with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai;
-- root height comes from the HumanML3D root-height channel (dim 7), a 5-frame moving
-  mean of it (the channel jitters: at 6,000 steps it made 80% of the root's
-  acceleration), shifted by the
+- the XZ velocity and height channels jitter from frame to frame as the poses do, so
+  both go through the poses' Gaussian (``pmg.smooth.gaussian``, sigma 1 frame, over the
+  generated frames) before anything else uses them. Root acceleration on the CMU windows
+  (K = 3, 1 / 2 / 4 / 8 given frames): 5.13 / 3.70 / 3.59 / 3.52 m/s^2 with a 5-frame
+  moving mean of the height alone, 3.19 / 3.14 / 3.16 / 3.13 with this (real 2.28); K = 1:
+  6.08 / 4.47 / 4.30 / 3.66 to 3.51 / 3.51 / 3.51 / 3.17. Bandai, 2 given frames: 2.40 to
+  2.13 (real 2.59). The joint error did not move. With the given frames' placeholder
+  channels as samples too, a timeline's seams went from 10.6 to 13.7 m/s^2;
+- root height comes from the HumanML3D root-height channel (dim 7), shifted by the
   mismatch at the given frames (a given frame's own height against its neighbour's
   channel): linearly between two of them, held beyond the first and the last. The
   mismatch is mostly the user's character against the reference skeleton the model
@@ -71,12 +77,11 @@ import math
 import numpy as np
 
 from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
-from .smooth import smooth_poses, windowed
+from .smooth import gaussian, smooth_poses
 
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
 ROOT_LIN_VEL = slice(5, 7)  # root XZ velocity in the facing frame (m/frame)
 ROOT_HEIGHT = 7
-HEIGHT_SMOOTH = 2  # frames each side of the height channel's moving mean
 #: Frames over which a given pair's velocity fades out (0.5 s at 20 fps); pmg.floor's lift
 #: fades in over as many from each given frame.
 FADE = 10
@@ -104,12 +109,18 @@ def runs(mask: np.ndarray) -> list[tuple[int, int]]:
 
 def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(yaw rate w [N], XZ velocity v [N, 2], height h [N]): the HumanML3D root channels,
-    a given frame taking those of its nearest generated neighbour inside [lo, hi) (next
-    first); with none, w = v = 0 and its own root height."""
+    """(yaw rate w [N], XZ velocity v [N, 2], height h [N]): the HumanML3D root channels
+    (v and h smoothed over the generated frames of [lo, hi)), a given frame taking those of
+    its nearest generated neighbour inside [lo, hi) (next first); with none, w = v = 0 and
+    its own root height."""
     w = raw[:, ROOT_ROT_VEL].copy()
     v = raw[:, ROOT_LIN_VEL].copy()
     h = raw[:, ROOT_HEIGHT].copy()
+    # the velocity and height channels jitter from frame to frame, as the poses do (most
+    # of the root's acceleration): the poses' Gaussian over the generated frames (a given
+    # frame's dims 4:8 are only the mean)
+    v[lo:hi] = gaussian(v[lo:hi], ~given[lo:hi])
+    h[lo:hi] = gaussian(h[lo:hi], ~given[lo:hi])
     for t in range(lo, hi):
         if not given[t]:
             continue
@@ -117,11 +128,8 @@ def _root_channels(raw: np.ndarray, given: np.ndarray, lo: int, hi: int
         if src is None:
             w[t], v[t], h[t] = 0.0, 0.0, raw[t, 2]
         else:
-            w[t], v[t], h[t] = raw[src, ROOT_ROT_VEL], raw[src, ROOT_LIN_VEL], raw[src, ROOT_HEIGHT]
+            w[t], v[t], h[t] = w[src], v[src], h[src]
     carry_velocity(raw, given, lo, hi, v)
-    # the height channel jitters from frame to frame (most of the root's acceleration was
-    # vertical): a centred mean over 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
-    h[lo:hi] = windowed(h[lo:hi], HEIGHT_SMOOTH, np.mean)
     return w, v, h
 
 

@@ -406,6 +406,28 @@ def test_smoothing_removes_frame_rate_jitter_keeps_a_steady_motion_and_the_keyfr
     np.testing.assert_allclose(smooth.smooth_poses(x, np.zeros(n, bool))[0], expect, atol=1e-12)
 
 
+def test_the_root_velocity_and_height_jitter_is_smoothed_like_the_poses():
+    n = 40
+    raw = _raw_still(n, _pose())
+    raw[:, decode.ROOT_LIN_VEL] = (0.03, 0.05)
+    raw[::2, 5] += 0.02  # the sideways velocity zig-zags from frame to frame
+    raw[:, decode.ROOT_HEIGHT] = 0.9 + 0.01 * (-1.0) ** np.arange(n)
+    given = np.zeros(n, bool)
+    w, v, h = decode._root_channels(raw, given, 0, n)
+    np.testing.assert_allclose(v[:, 0], smooth.gaussian(raw[:, 5]), atol=1e-15)
+    np.testing.assert_allclose(h, smooth.gaussian(raw[:, decode.ROOT_HEIGHT]), atol=1e-15)
+    inner = slice(smooth.RADIUS, n - smooth.RADIUS)
+    assert np.ptp(v[inner, 0]) < 0.1 * 0.02 and np.ptp(h[inner]) < 0.1 * 0.02
+    np.testing.assert_allclose(v[inner, 1], 0.05, atol=1e-12)  # a steady channel is kept
+    # smooth_poses is the same kernel, given frames restored
+    x = np.random.default_rng(2).normal(0, 1, (n, 3))
+    keep = np.zeros(n, bool)
+    keep[7] = True
+    out = smooth.smooth_poses(x, keep)
+    np.testing.assert_array_equal(out[7], x[7])
+    np.testing.assert_array_equal(out[~keep], smooth.gaussian(x)[~keep])
+
+
 def test_floor_lifts_sinking_feet_and_leaves_keyframes_and_a_lower_floor_alone():
     n = 40
     pose = _pose()

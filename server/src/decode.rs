@@ -20,8 +20,10 @@
 //!   and the turn by the ratio of the first (last) span with a generated frame inside.
 //!   On motion it does not know the model walks where the keyframes stand (the
 //!   figures are in `pmg.decode`'s docstring);
-//! - root height is a 5-frame moving mean of the HumanML3D root-height channel
-//!   (dim 7; the channel jitters from frame to frame), shifted to meet the
+//! - the XZ velocity and height channels jitter from frame to frame as the poses do:
+//!   both go through the poses' Gaussian ([`smooth::gaussian`]) before anything else
+//!   uses them (the figures are in `pmg.decode`'s docstring);
+//! - root height is the HumanML3D root-height channel (dim 7), shifted to meet the
 //!   given frames: linear between two, held beyond the first and the last (the mismatch
 //!   is mostly the user's character against the reference skeleton: a taller one keeps
 //!   its feet on the floor only if the shift stays);
@@ -54,8 +56,6 @@ pub const ROOT_ROT_VEL: usize = 4;
 pub const ROOT_LIN_VEL: usize = 5;
 /// Dim of the HumanML3D root height.
 pub const ROOT_HEIGHT: usize = 7;
-/// Frames each side of the height channel's moving mean.
-pub const HEIGHT_SMOOTH: usize = 2;
 /// First dim of ric (joints 1..21, 3 each).
 const RIC: usize = 8;
 /// Frames over which a given pair's velocity fades out (0.5 s at 20 fps).
@@ -212,9 +212,10 @@ pub struct Root {
     pub shift: Vec<f64>,
 }
 
-/// The HumanML3D root channels (yaw rate w, XZ velocity v, height h) of every frame,
-/// a given frame in `[lo, hi)` taking those of its nearest generated neighbour inside
-/// the run (next first); with none, w = v = 0 and its own root height.
+/// The HumanML3D root channels (yaw rate w, XZ velocity v, height h) of every frame (v
+/// and h smoothed over the generated frames of `[lo, hi)`), a given frame in the run
+/// taking those of its nearest generated neighbour inside it (next first); with none,
+/// w = v = 0 and its own root height.
 fn root_channels(
     raw: &[f32],
     given: &[bool],
@@ -227,6 +228,18 @@ fn root_channels(
         .map(|t| [at(raw, t, ROOT_LIN_VEL), at(raw, t, ROOT_LIN_VEL + 1)])
         .collect();
     let mut h: Vec<f64> = (0..n).map(|t| at(raw, t, ROOT_HEIGHT)).collect();
+    // the velocity and height channels jitter from frame to frame, as the poses do (most
+    // of the root's acceleration): the poses' Gaussian over the generated frames (a
+    // given frame's dims 4..8 are only the mean)
+    let generated: Vec<bool> = given[lo..hi].iter().map(|&g| !g).collect();
+    for c in 0..2 {
+        let vc: Vec<f64> = v[lo..hi].iter().map(|q| q[c]).collect();
+        for (q, s) in v[lo..hi].iter_mut().zip(smooth::gaussian(&vc, &generated)) {
+            q[c] = s;
+        }
+    }
+    let hs = smooth::gaussian(&h[lo..hi], &generated);
+    h[lo..hi].copy_from_slice(&hs);
     for t in lo..hi {
         if !given[t] {
             continue;
@@ -247,10 +260,6 @@ fn root_channels(
         }
     }
     carry_velocity(raw, given, lo, hi, &mut v);
-    // the height channel jitters from frame to frame: a centred mean over
-    // 2 * HEIGHT_SMOOTH + 1 frames, cut at the run's ends
-    let hs = smooth::windowed(&h[lo..hi], HEIGHT_SMOOTH, smooth::mean);
-    h[lo..hi].copy_from_slice(&hs);
     (w, v, h)
 }
 

@@ -8,7 +8,10 @@
 //! the motion. It runs per run of known frames, before the keyframe anchoring of
 //! [`decode`](crate::decode); at a run's ends the kernel is cut at the run and its
 //! weights renormalized. Given frames take part as samples (the generated frames next
-//! to a keyframe are pulled toward its pose) and are never changed themselves.
+//! to a keyframe are pulled toward its pose) and are never changed themselves. The same
+//! kernel ([`gaussian`]) smooths the root's XZ velocity and height channels in
+//! [`decode`](crate::decode), which jitter in the same way; there only the generated
+//! frames are samples (a given frame's velocity and height dims are not the model's).
 
 /// The kernel's standard deviation, frames (50 ms at 20 fps).
 pub const SIGMA: f64 = 1.0;
@@ -16,8 +19,8 @@ pub const SIGMA: f64 = 1.0;
 pub const RADIUS: usize = 3;
 
 /// Each frame's reduction (`f`) of `x` over the frames within `radius` of it, the window
-/// cut at the ends (the decoded root height's moving mean, [`floor`](crate::floor)'s
-/// running maximum and mean; `pmg.smooth.windowed`).
+/// cut at the ends ([`floor`](crate::floor)'s running maximum and mean;
+/// `pmg.smooth.windowed`).
 pub fn windowed(x: &[f64], radius: usize, f: impl Fn(&[f64]) -> f64) -> Vec<f64> {
     let n = x.len();
     (0..n)
@@ -36,6 +39,29 @@ pub fn weights() -> [f64; 2 * RADIUS + 1] {
         let k = i as f64 - RADIUS as f64;
         (-0.5 * (k / SIGMA) * (k / SIGMA)).exp()
     })
+}
+
+/// A series with every frame t replaced by the normalized Gaussian mean of the frames
+/// `t - RADIUS ..= t + RADIUS` inside it that are `samples` (`pmg.smooth.gaussian`); a
+/// frame with no sample in reach keeps its value. The decoded root's velocity and
+/// height channels, over the generated frames.
+pub fn gaussian(x: &[f64], samples: &[bool]) -> Vec<f64> {
+    let n = x.len();
+    let w = weights();
+    (0..n)
+        .map(|t| {
+            let (lo, hi) = (t.saturating_sub(RADIUS), (t + RADIUS + 1).min(n));
+            let k: Vec<f64> = (lo..hi)
+                .map(|s| if samples[s] { w[s + RADIUS - t] } else { 0.0 })
+                .collect();
+            let total: f64 = k.iter().sum();
+            if total > 0.0 {
+                k.iter().zip(&x[lo..hi]).map(|(ks, v)| ks / total * v).sum()
+            } else {
+                x[t]
+            }
+        })
+        .collect()
 }
 
 /// Smooths the poses of one run in place: each generated frame t becomes the
@@ -89,6 +115,28 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn the_series_gaussian_is_the_pose_gaussian_on_every_frame() {
+        let x: Vec<f64> = (0..9)
+            .map(|t| ((t * 7) % 5) as f64 - 0.3 * t as f64)
+            .collect();
+        let mut poses: Vec<[[f64; 3]; 1]> = x.iter().map(|&v| [[v, 0.0, 0.0]]).collect();
+        smooth_poses(&mut poses, &[false; 9]);
+        for (g, p) in gaussian(&x, &[true; 9]).iter().zip(&poses) {
+            assert!((g - p[0][0]).abs() < 1e-12);
+        }
+        assert_eq!(gaussian(&[2.5], &[true]), vec![2.5]);
+        // frames that are not samples do not count, and one with none in reach keeps its value
+        let mut samples = [true; 9];
+        samples[..5].fill(false);
+        let g = gaussian(&x, &samples);
+        assert_eq!(g[0], x[0]);
+        let w = weights();
+        let want =
+            (w[2] * x[5] + w[3] * x[6] + w[4] * x[7] + w[5] * x[8]) / (w[2] + w[3] + w[4] + w[5]);
+        assert!((g[6] - want).abs() < 1e-12);
     }
 
     #[test]
