@@ -19,8 +19,11 @@ lacks, smoothly:
    FADE)``, so that keyframes stay where they are and the motion does not jump next to
    them; every joint's y is raised by the faded lift.
 
-It runs after the rigid skeleton (the bone lengths are final) and before the foot lock
-(which pins feet in XZ at the heights this leaves). The Rust service does the same
+It runs last, after the rigid skeleton and the foot lock: the lock re-aims a foot bone
+when it pins the ankle and the ball of the foot apart, and that can take the ball under
+the floor (run before the lock, the lowest foot of the Bandai test takes was 2.0 cm under
+the floor on average; run after it, 1.2 to 1.6). A lift is vertical, so a pinned foot
+stays pinned. The Rust service does the same
 (server/src/floor.rs); docs/contract.md section 7.
 """
 

@@ -5,9 +5,9 @@ order (docs/contract.md section 7).
    given frames; joints from ric, smoothed over time (``pmg.smooth``);
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
-3. ``pmg.floor``: the body lifted where a foot is below the floor;
-4. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
+3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
    joint within the bundle's contact height of the floor (``foot_lock``);
+4. ``pmg.floor``: the body lifted where a foot is below the floor;
 5. given frames are set to the given poses exactly (the stages above reproduce them to
    round-off; this makes it exact);
 6. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
@@ -53,11 +53,10 @@ def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray
     out = np.zeros_like(decoded)
     for lo, hi in decode.runs(known):
         p, _ = skeleton.rebuild(decoded[lo:hi], offsets[lo:hi])
-        p = floor.lift(p, given[lo:hi], level)
         if foot_lock:
             contact = footlock.contacts(raw[lo:hi, PMG_CONTACT], p, level, contact_height)
             p = footlock.lock_feet(p, contact, given[lo:hi], lengths[lo:hi])
-        out[lo:hi] = p
+        out[lo:hi] = floor.lift(p, given[lo:hi], level)
     out[given] = decoded[given]
     return out, offsets
 

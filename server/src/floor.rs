@@ -1,4 +1,4 @@
-//! Floor (docs/contract.md section 7, step 3; the Python reference is
+//! Floor (docs/contract.md section 7, step 4; the Python reference is
 //! `models/pmg/floor.py`): generated feet do not sink below the floor.
 //!
 //! The root height comes from the model's height channel, shifted to meet the
@@ -18,8 +18,9 @@
 //!    frame / FADE)`, so keyframes stay where they are and the motion does not jump
 //!    next to them; every joint's y is raised by the faded lift.
 //!
-//! It runs after the rigid skeleton (the bone lengths are final) and before the foot
-//! lock, which pins feet in XZ at the heights this leaves.
+//! It runs last, after the rigid skeleton and the foot lock: the lock re-aims a foot
+//! bone when it pins the ankle and the ball of the foot apart, and that can take the
+//! ball under the floor. A lift is vertical, so a pinned foot stays pinned.
 
 use crate::decode::{Joints, FADE};
 use crate::smooth::{self, windowed};

@@ -1,4 +1,4 @@
-//! Foot locking (docs/contract.md section 7, step 4; the Python reference is
+//! Foot locking (docs/contract.md section 7, step 3; the Python reference is
 //! `models/pmg/footlock.py`): a foot the model says is in contact stays where it was
 //! planted (unless the body moves too far away from it).
 //!

@@ -6,10 +6,10 @@
 //!    ([`smooth`](crate::smooth));
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
-//! 3. [`floor`](crate::floor): the body lifted where a foot is below the floor;
-//! 4. [`footlock`](crate::footlock): feet pinned while in contact: the contact
+//! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
 //!    channels, or a foot joint within the bundle's contact height of the floor (the
 //!    request's `foot_lock`), on the bone lengths of those offsets;
+//! 4. [`floor`](crate::floor): the body lifted where a foot is below the floor;
 //! 5. given frames set to the given poses exactly (the stages above reproduce them to
 //!    round-off; this makes it exact);
 //! 6. the placement ([`Canonical::placement`]) to world space, and the rotations of the
@@ -77,11 +77,10 @@ fn canonical(
     let level = floor::floor_level(keyframes.iter().map(|(_, p)| p));
     let mut out = vec![[[0.0; 3]; JOINTS]; n];
     for (lo, hi) in decode::runs(known) {
-        let mut rigid: Vec<Joints> = (lo..hi)
+        let rigid: Vec<Joints> = (lo..hi)
             .map(|t| skeleton::rebuild(&decoded[t], &offsets[t]).0)
             .collect();
-        floor::lift(&mut rigid, &given[lo..hi], level);
-        let run = if foot_lock {
+        let mut run = if foot_lock {
             let channels: Vec<[f64; 4]> = (lo..hi)
                 .map(|t| {
                     let f = &raw[t * FEATURE_DIM + CONTACTS..t * FEATURE_DIM + CONTACTS + 4];
@@ -93,6 +92,7 @@ fn canonical(
         } else {
             rigid
         };
+        floor::lift(&mut run, &given[lo..hi], level);
         out[lo..hi].copy_from_slice(&run);
     }
     for (t, &g) in given.iter().enumerate() {
@@ -274,8 +274,10 @@ mod tests {
         let given: Vec<bool> = (0..n).map(|t| t == 2).collect();
         let known: Vec<bool> = (0..n).map(|t| !(5..9).contains(&t)).collect();
         let t = Canonical::IDENTITY;
-        let part = output(&raw, &given, &known, &t, true, &H, Some(t));
-        let full = output(&raw, &given, &[true; 12], &t, true, &H, Some(t));
+        // contact heights 0: no foot is locked (a lock span's pin is its mean, which
+        // differs between a run and the whole motion)
+        let part = output(&raw, &given, &known, &t, true, &[0.0; 4], Some(t));
+        let full = output(&raw, &given, &[true; 12], &t, true, &[0.0; 4], Some(t));
         assert_eq!(part.joints[6], [[0.0; 3]; JOINTS]);
         assert_eq!(part.rotations[6], [[1.0, 0.0, 0.0, 0.0]; JOINTS]);
         // frames 0..5 lie on the run that holds the given frame: as in the full motion
