@@ -22,7 +22,7 @@ lacks, smoothly:
 It runs last, after the rigid skeleton and the foot lock: the lock re-aims a foot bone
 when it pins the ankle and the ball of the foot apart, and that can take the ball under
 the floor (run before the lock, the lowest foot of the Bandai test takes was 2.0 cm under
-the floor on average; run after it, 1.2 to 1.6). A lift is vertical, so a pinned foot
+the floor on average, pmg-eval; run after it, 1.2). A lift is vertical, so a pinned foot
 stays pinned. The Rust service does the same
 (server/src/floor.rs); docs/contract.md section 7.
 """
