@@ -41,25 +41,28 @@ pub fn weights() -> [f64; 2 * RADIUS + 1] {
     })
 }
 
+/// Frame t's window in a series of `n` frames: its first frame and the normalized
+/// kernel weights of frames `t - RADIUS ..= t + RADIUS` inside the series, 0 for a frame
+/// that is not a `sample`; `None` when no sample is in reach.
+fn window(t: usize, n: usize, sample: impl Fn(usize) -> bool) -> Option<(usize, Vec<f64>)> {
+    let w = weights();
+    let (lo, hi) = (t.saturating_sub(RADIUS), (t + RADIUS + 1).min(n));
+    let k: Vec<f64> = (lo..hi)
+        .map(|s| if sample(s) { w[s + RADIUS - t] } else { 0.0 })
+        .collect();
+    let total: f64 = k.iter().sum();
+    (total > 0.0).then(|| (lo, k.iter().map(|ks| ks / total).collect()))
+}
+
 /// A series with every frame t replaced by the normalized Gaussian mean of the frames
 /// `t - RADIUS ..= t + RADIUS` inside it that are `samples` (`pmg.smooth.gaussian`); a
 /// frame with no sample in reach keeps its value. The decoded root's velocity and
 /// height channels, over the generated frames.
 pub fn gaussian(x: &[f64], samples: &[bool]) -> Vec<f64> {
-    let n = x.len();
-    let w = weights();
-    (0..n)
-        .map(|t| {
-            let (lo, hi) = (t.saturating_sub(RADIUS), (t + RADIUS + 1).min(n));
-            let k: Vec<f64> = (lo..hi)
-                .map(|s| if samples[s] { w[s + RADIUS - t] } else { 0.0 })
-                .collect();
-            let total: f64 = k.iter().sum();
-            if total > 0.0 {
-                k.iter().zip(&x[lo..hi]).map(|(ks, v)| ks / total * v).sum()
-            } else {
-                x[t]
-            }
+    (0..x.len())
+        .map(|t| match window(t, x.len(), |s| samples[s]) {
+            Some((lo, k)) => k.iter().zip(&x[lo..]).map(|(ks, v)| ks * v).sum(),
+            None => x[t],
         })
         .collect()
 }
@@ -69,15 +72,11 @@ pub fn gaussian(x: &[f64], samples: &[bool]) -> Vec<f64> {
 /// poses before any is smoothed); given frames are left as they are.
 pub fn smooth_poses<const J: usize>(poses: &mut [[[f64; 3]; J]], given: &[bool]) {
     let n = poses.len();
-    let w = weights();
     let before = poses.to_vec();
     for t in (0..n).filter(|&t| !given[t]) {
-        let (lo, hi) = (t.saturating_sub(RADIUS), (t + RADIUS + 1).min(n));
-        let k = &w[lo + RADIUS - t..hi + RADIUS - t];
-        let total: f64 = k.iter().sum();
+        let (lo, k) = window(t, n, |_| true).expect("every frame is a sample");
         let mut out = [[0.0f64; 3]; J];
-        for (ks, pose) in k.iter().zip(&before[lo..hi]) {
-            let ks = ks / total;
+        for (ks, pose) in k.iter().zip(&before[lo..]) {
             for (o, p) in out.iter_mut().zip(pose) {
                 for (oc, pc) in o.iter_mut().zip(p) {
                     *oc += ks * pc;
