@@ -279,6 +279,17 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
+def neighbour(given: np.ndarray, a: int) -> int | None:
+    """A given frame a's nearest generated neighbour in one run's mask: a+1, else a-1,
+    else None."""
+    n = len(given)
+    if a + 1 < n and not given[a + 1]:
+        return a + 1
+    if a > 0 and not given[a - 1]:
+        return a - 1
+    return None
+
+
 def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     """Root-relative poses [n, 21, 3] (ric) of one run, each generated frame moved by the
     given frames' mismatches so that the motion runs into every keyframe instead of
@@ -296,7 +307,7 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
         return out
     err = {}
     for a in anchors:
-        nb = a + 1 if a + 1 < n and not given[a + 1] else (a - 1 if a > 0 and not given[a - 1] else None)
+        nb = neighbour(given, a)
         if nb is None:
             err[a] = np.zeros_like(ric[a])
             continue

@@ -2,7 +2,9 @@
 order (docs/contract.md section 7).
 
 1. ``pmg.decode``: root yaw, XZ and height from the velocity channels, anchored to the
-   given frames; joints from ric, smoothed over time (``pmg.smooth``);
+   given frames; joints from ric, smoothed over time (``pmg.smooth``); then
+   ``pmg.trust``: between two keyframes the model's poses give way to the keyframes'
+   interpolation as far as the model does not carry the keyframes' poses on;
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
@@ -20,7 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import decode, floor, footlock, skeleton
+from . import decode, floor, footlock, skeleton, trust
 from .motion import DEFAULT_CONTACT_HEIGHT, PMG_CONTACT, CanonicalTransform, output_placement
 
 
@@ -46,7 +48,7 @@ def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray
     n = len(raw)
     given = np.asarray(given, dtype=bool).reshape(n)
     known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
-    decoded = decode.decode_joints(raw, given, known)
+    decoded = trust.trust_poses(raw, decode.decode_joints(raw, given, known), given, known)
     offsets = skeleton.frame_offsets(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
     lengths = skeleton.bone_lengths(offsets)
     level = floor.floor_level(decoded[given])

@@ -491,3 +491,66 @@ def test_consecutive_given_frames_carry_their_velocity_into_the_generated_frames
     out = decode.anchor_poses(ric, given)
     e = ric[4] + vel - ric[5]
     np.testing.assert_allclose(out[5] - ric[5], (1 - 1 / decode.POSE_FADE_OUT) * e, atol=1e-12)
+
+
+def _rotated_bones(ric: np.ndarray, deg: float) -> np.ndarray:
+    """ric [21, 3] with every bone not attached to the root tilted by ``deg`` (toward a
+    fixed direction perpendicular to it), rebuilt down the chains."""
+    from pmg.motion import PARENTS
+    out = ric.copy()
+    for j in range(1, 22):
+        p = PARENTS[j]
+        if p == 0:
+            continue
+        d = ric[j - 1] - ric[p - 1]
+        length = np.linalg.norm(d)
+        d = d / length
+        side = np.cross(d, [0.3, 0.5, 0.8])
+        side /= np.linalg.norm(side)
+        r = np.radians(deg)
+        out[j - 1] = out[p - 1] + length * (np.cos(r) * d + np.sin(r) * side)
+    return out
+
+
+def test_pose_distrust_is_the_bone_angle_to_the_neighbour_on_a_ramp():
+    from pmg import trust
+    ric0 = keyframe_raw267(_pose()[None].astype(np.float32))[0, 8:71].astype(np.float64).reshape(21, 3)
+    given = np.array([True, False, False, True, False])
+    for deg, want in ((0.0, 0.0), (10.0, 0.0), (trust.TRUST_FULL + 5.0, 0.25), (25.0, 0.5), (50.0, 1.0)):
+        ric = np.repeat(ric0[None], 5, axis=0)
+        ric[1] = _rotated_bones(ric0, deg)  # frame 0's neighbour
+        c = trust.distrust(ric, given)
+        assert set(c) == {0, 3}
+        np.testing.assert_allclose(c[0], want, atol=1e-9)
+        assert c[3] == 0.0  # its neighbour (4) holds its pose
+    # a given frame between two given frames has no neighbour: trusted
+    assert trust.distrust(np.repeat(ric0[None], 3, 0), np.array([True, True, True])) == {0: 0.0, 1: 0.0, 2: 0.0}
+
+
+def test_untrusted_keyframes_pull_the_poses_between_them_to_their_interpolation():
+    from pmg import trust
+    rng = np.random.default_rng(8)
+    n = 12
+    joints = rng.normal(0, 0.3, (n, 22, 3))
+    given = np.zeros(n, bool)
+    given[[2, 8]] = True
+    flat = np.array([1.0, 0.0, 1.0])
+
+    def local(p):
+        return p - p[0] * flat
+
+    # no distrust: nothing moves; full distrust at both: the interpolation, root XZ kept
+    np.testing.assert_array_equal(trust.blend(joints, given, {2: 0.0, 8: 0.0}), joints)
+    out = trust.blend(joints, given, {2: 1.0, 8: 1.0})
+    for t in range(3, 8):
+        u = (t - 2) / 6
+        np.testing.assert_allclose(local(out[t]), (1 - u) * local(joints[2]) + u * local(joints[8]), atol=1e-12)
+        np.testing.assert_allclose(out[t, 0, [0, 2]], joints[t, 0, [0, 2]], atol=1e-12)
+    # given frames and the frames beyond the first and the last are untouched
+    keep = [0, 1, 2, 8, 9, 10, 11]
+    np.testing.assert_array_equal(out[keep], joints[keep])
+    # one side distrusted: the weight falls linearly to the other
+    half = trust.blend(joints, given, {2: 1.0, 8: 0.0})
+    t, u = 4, 2 / 6
+    target = joints[t, 0] * flat + (1 - u) * local(joints[2]) + u * local(joints[8])
+    np.testing.assert_allclose(half[t], joints[t] + (1 - u) * (target - joints[t]), atol=1e-12)

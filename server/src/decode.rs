@@ -65,10 +65,23 @@ pub const FADE: usize = 10;
 pub const POSE_FADE_OUT: usize = 20;
 
 /// Root-relative poses (ric, joints 1..21) of one frame, f64.
-type Ric = [[f64; 3]; JOINTS - 1];
+pub type Ric = [[f64; 3]; JOINTS - 1];
 
-fn ric_of(raw: &[f32], t: usize) -> Ric {
+/// Frame t's ric, as the features carry it.
+pub fn ric_of(raw: &[f32], t: usize) -> Ric {
     std::array::from_fn(|j| std::array::from_fn(|c| at(raw, t, RIC + 3 * j + c)))
+}
+
+/// A given frame a's nearest generated neighbour in one run's mask: a+1, else a-1
+/// (`pmg.decode.neighbour`).
+pub fn neighbour(given: &[bool], a: usize) -> Option<usize> {
+    if a + 1 < given.len() && !given[a + 1] {
+        Some(a + 1)
+    } else if a > 0 && !given[a - 1] {
+        Some(a - 1)
+    } else {
+        None
+    }
 }
 
 /// The ric of every frame with each run's generated frames smoothed ([`smooth`]), then
@@ -83,14 +96,7 @@ fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
         let err: Vec<Ric> = anchors
             .iter()
             .map(|&a| {
-                let nb = if a + 1 < hi && !given[a + 1] {
-                    Some(a + 1)
-                } else if a > lo && !given[a - 1] {
-                    Some(a - 1)
-                } else {
-                    None
-                };
-                let Some(nb) = nb else {
+                let Some(nb) = neighbour(&given[lo..hi], a - lo).map(|nb| nb + lo) else {
                     return [[0.0; 3]; JOINTS - 1];
                 };
                 // a given frame on a's other side gives the motion's velocity: the

@@ -35,4 +35,5 @@ pub mod request;
 pub mod skeleton;
 pub mod smooth;
 pub mod timeline;
+pub mod trust;
 pub mod unipc;

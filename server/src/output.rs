@@ -3,7 +3,9 @@
 //!
 //! 1. [`decode`](crate::decode): root yaw, XZ and height from the velocity channels,
 //!    anchored to the given frames; joints from ric, smoothed over time
-//!    ([`smooth`](crate::smooth));
+//!    ([`smooth`](crate::smooth)); then [`trust`](crate::trust): between two keyframes
+//!    the model's poses give way to the keyframes' interpolation as far as the model does
+//!    not carry the keyframes' poses on;
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
 //! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
@@ -26,6 +28,7 @@ use crate::footlock;
 use crate::motion::{Canonical, FEATURE_DIM, JOINTS};
 use crate::request::{Pose, Rotations};
 use crate::skeleton;
+use crate::trust;
 
 /// First of the 4 foot-contact dims (left ankle, left foot, right ankle, right foot).
 const CONTACTS: usize = 263;
@@ -67,7 +70,8 @@ fn canonical(
     contact_height: &[f32; 4],
 ) -> (Vec<Joints>, Vec<skeleton::Offsets>) {
     let n = given.len();
-    let decoded = decode::decode_joints(raw, given, known);
+    let mut decoded = decode::decode_joints(raw, given, known);
+    trust::trust_poses(raw, &mut decoded, given, known);
     let keyframes: Vec<(usize, Joints)> = (0..n)
         .filter(|&t| given[t])
         .map(|t| (t, decoded[t]))
