@@ -535,9 +535,19 @@ def test_untrusted_keyframes_pull_the_poses_between_them_to_their_interpolation(
     given = np.zeros(n, bool)
     given[[2, 8]] = True
     flat = np.array([1.0, 0.0, 1.0])
+    # beyond the ends: frame 0's root half HOLD_REACH from frame 2's, frame 1's at it,
+    # frames 9-11 farther than HOLD_REACH from frame 8's
+    reach = trust.HOLD_REACH
+    joints[0, 0, [0, 2]] = joints[2, 0, [0, 2]] + [0.6 * reach / 2, 0.8 * reach / 2]
+    joints[1, 0, [0, 2]] = joints[2, 0, [0, 2]]
+    for t in (9, 10, 11):
+        joints[t, 0, [0, 2]] = joints[8, 0, [0, 2]] + [0.0, 1.01 * reach * (t - 8)]
 
     def local(p):
         return p - p[0] * flat
+
+    def toward(t, w, pose):
+        return joints[t] + w * (joints[t, 0] * flat + pose - joints[t])
 
     # no distrust: nothing moves; full distrust at both: the interpolation, root XZ kept
     np.testing.assert_array_equal(trust.blend(joints, given, {2: 0.0, 8: 0.0}), joints)
@@ -546,11 +556,12 @@ def test_untrusted_keyframes_pull_the_poses_between_them_to_their_interpolation(
         u = (t - 2) / 6
         np.testing.assert_allclose(local(out[t]), (1 - u) * local(joints[2]) + u * local(joints[8]), atol=1e-12)
         np.testing.assert_allclose(out[t, 0, [0, 2]], joints[t, 0, [0, 2]], atol=1e-12)
-    # given frames and the frames beyond the first and the last are untouched
-    keep = [0, 1, 2, 8, 9, 10, 11]
-    np.testing.assert_array_equal(out[keep], joints[keep])
+    # beyond the ends the given pose is held, fading with the root's distance from it
+    np.testing.assert_allclose(out[1], toward(1, 1.0, local(joints[2])), atol=1e-12)
+    np.testing.assert_allclose(out[0], toward(0, 0.5, local(joints[2])), atol=1e-12)
+    np.testing.assert_array_equal(out[[2, 8, 9, 10, 11]], joints[[2, 8, 9, 10, 11]])
     # one side distrusted: the weight falls linearly to the other
     half = trust.blend(joints, given, {2: 1.0, 8: 0.0})
-    t, u = 4, 2 / 6
-    target = joints[t, 0] * flat + (1 - u) * local(joints[2]) + u * local(joints[8])
-    np.testing.assert_allclose(half[t], joints[t] + (1 - u) * (target - joints[t]), atol=1e-12)
+    u = 2 / 6
+    np.testing.assert_allclose(half[4], toward(4, 1 - u, (1 - u) * local(joints[2]) + u * local(joints[8])),
+                               atol=1e-12)

@@ -10,8 +10,8 @@
 //! given frame a gets a distrust `c_a` from that angle ([`distrust`]), and between
 //! consecutive given frames a < b each generated frame's root-relative pose (its joints
 //! less the root's XZ) moves toward the linear interpolation of a's and b's by
-//! `(1 - u) c_a + u c_b` ([`blend`]). Beyond the first and the last given frame nothing
-//! changes, nor does the root's XZ.
+//! `(1 - u) c_a + u c_b` ([`blend`]); beyond the first (last) given frame, toward that
+//! frame's pose while the root stays near it. The root's XZ never changes.
 
 use crate::decode::{self, neighbour, Joints, Ric};
 use crate::motion::JOINTS;
@@ -21,6 +21,10 @@ use crate::skeleton::PARENTS;
 pub const TRUST_FULL: f64 = 15.0;
 /// ... and from which the frames between two given frames follow the interpolation.
 pub const TRUST_NONE: f64 = 35.0;
+/// Beyond the first and the last given frame an untrusted given pose is held while the
+/// root stays this close to where it was (metres, about a step), fading out linearly
+/// with the distance: a body that walks on takes the model's poses back.
+pub const HOLD_REACH: f64 = 0.5;
 
 /// Unit directions of the bones whose parent is not the root (their direction in ric
 /// needs no root height), in joint order.
@@ -61,26 +65,47 @@ pub fn distrust(ric: &[Ric], given: &[bool]) -> Vec<f64> {
         .collect()
 }
 
+/// Frame `p` moved by `w` toward `pose` (root-relative: XZ from the root, absolute
+/// heights) placed at its own root's XZ.
+fn toward(p: &mut Joints, w: f64, pose: &Joints) {
+    let base = [p[0][0], 0.0, p[0][2]];
+    for (pj, qj) in p.iter_mut().zip(pose) {
+        for k in 0..3 {
+            pj[k] += w * (base[k] + qj[k] - pj[k]);
+        }
+    }
+}
+
 /// One run's canonical joints with each generated frame between two given frames moved
-/// toward their interpolation, by the weights of `c` ([`distrust`]).
+/// toward their interpolation, and each frame beyond the first (last) given frame
+/// toward that frame's pose while the root stays within [`HOLD_REACH`] of it, by the
+/// weights of `c` ([`distrust`]).
 pub fn blend(joints: &mut [Joints], given: &[bool], c: &[f64]) {
     let anchors: Vec<usize> = (0..given.len()).filter(|&t| given[t]).collect();
-    // the root's XZ: root-relative poses keep their heights
-    let local = |p: &Joints, j: usize| [p[j][0] - p[0][0], p[j][1], p[j][2] - p[0][2]];
+    let (Some(&first), Some(&last)) = (anchors.first(), anchors.last()) else {
+        return;
+    };
+    // root-relative poses keep their heights: only the root's XZ is taken off
+    let local = |p: &Joints| -> Joints {
+        std::array::from_fn(|j| [p[j][0] - p[0][0], p[j][1], p[j][2] - p[0][2]])
+    };
     for w2 in anchors.windows(2) {
         let (a, b) = (w2[0], w2[1]);
-        let (pa, pb) = (joints[a], joints[b]);
+        let (la, lb) = (local(&joints[a]), local(&joints[b]));
         for (i, frame) in joints[a + 1..b].iter_mut().enumerate() {
             let u = (i + 1) as f64 / (b - a) as f64;
-            let w = (1.0 - u) * c[a] + u * c[b];
-            let base = [frame[0][0], 0.0, frame[0][2]];
-            for (j, fj) in frame.iter_mut().enumerate() {
-                let (la, lb) = (local(&pa, j), local(&pb, j));
-                for k in 0..3 {
-                    let target = base[k] + (1.0 - u) * la[k] + u * lb[k];
-                    fj[k] += w * (target - fj[k]);
-                }
-            }
+            let pose: Joints = std::array::from_fn(|j| {
+                std::array::from_fn(|k| (1.0 - u) * la[j][k] + u * lb[j][k])
+            });
+            toward(frame, (1.0 - u) * c[a] + u * c[b], &pose);
+        }
+    }
+    let n = joints.len();
+    for (a, beyond) in [(first, 0..first), (last, last + 1..n)] {
+        let (pose, root) = (local(&joints[a]), joints[a][0]);
+        for frame in &mut joints[beyond] {
+            let away = (frame[0][0] - root[0]).hypot(frame[0][2] - root[2]);
+            toward(frame, c[a] * (1.0 - away / HOLD_REACH).max(0.0), &pose);
         }
     }
 }
@@ -173,6 +198,19 @@ mod tests {
                 })
             })
             .collect();
+        // beyond the ends: frame 0's root half HOLD_REACH from frame 2's, frame 1's at
+        // it, frames 9..12 farther than HOLD_REACH from frame 8's
+        let r2 = joints[2][0];
+        joints[0][0] = [
+            r2[0] + 0.3 * HOLD_REACH,
+            joints[0][0][1],
+            r2[2] + 0.4 * HOLD_REACH,
+        ];
+        joints[1][0] = [r2[0], joints[1][0][1], r2[2]];
+        let r8 = joints[8][0];
+        for (i, p) in joints[9..12].iter_mut().enumerate() {
+            p[0] = [r8[0], p[0][1], r8[2] + 1.01 * HOLD_REACH * (i + 1) as f64];
+        }
         let orig = joints.clone();
         let mut given = vec![false; n];
         given[2] = true;
@@ -184,12 +222,13 @@ mod tests {
         c[8] = 1.0;
         blend(&mut joints, &given, &c);
         let local = |p: &Joints, j: usize, k: usize| p[j][k] - if k == 1 { 0.0 } else { p[0][k] };
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-12;
         for t in 3..8 {
             let u = (t - 2) as f64 / 6.0;
             for j in 0..JOINTS {
                 for k in 0..3 {
                     let want = (1.0 - u) * local(&orig[2], j, k) + u * local(&orig[8], j, k);
-                    assert!((local(&joints[t], j, k) - want).abs() < 1e-12);
+                    assert!(close(local(&joints[t], j, k), want));
                 }
             }
             assert_eq!(
@@ -197,8 +236,20 @@ mod tests {
                 [orig[t][0][0], orig[t][0][2]]
             );
         }
-        for t in [0, 1, 2, 8, 9, 10, 11] {
-            assert_eq!(joints[t], orig[t], "frame {t}: given or beyond the ends");
+        // beyond the ends the given pose is held, fading with the root's distance from it
+        for (t, w) in [(1, 1.0), (0, 0.5)] {
+            for j in 0..JOINTS {
+                for k in 0..3 {
+                    let target = if k == 1 { 0.0 } else { orig[t][0][k] } + local(&orig[2], j, k);
+                    assert!(close(
+                        joints[t][j][k],
+                        orig[t][j][k] + w * (target - orig[t][j][k])
+                    ));
+                }
+            }
+        }
+        for t in [2, 8, 9, 10, 11] {
+            assert_eq!(joints[t], orig[t], "frame {t}: given, or beyond HOLD_REACH");
         }
     }
 }
