@@ -199,6 +199,12 @@ def _step(v: np.ndarray, phi: float) -> np.ndarray:
     return np.array([v[0] * c - v[1] * s, v[0] * s + v[1] * c])
 
 
+def _forward(phi: np.ndarray, xz: np.ndarray, w: np.ndarray, v: np.ndarray, t: int, r: float) -> None:
+    """One step from t - 1 to t, the turn and the step scaled by r (the travel ratio, or 1)."""
+    phi[t] = phi[t - 1] + r * 2.0 * w[t - 1]
+    xz[t] = xz[t - 1] + r * _step(v[t - 1], phi[t])
+
+
 def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(phi [N], root [N, 3], height_shift [N]) of raw (de-normalized) canonical features
@@ -223,8 +229,7 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
         if not anchors:  # text only: start at the origin, yaw 0
             phi[lo], xz[lo] = 0.0, 0.0
             for t in range(lo + 1, hi):
-                phi[t] = phi[t - 1] + 2.0 * w[t - 1]
-                xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
+                _forward(phi, xz, w, v, t, 1.0)
             height[lo:hi] = h[lo:hi]
             continue
         a0 = anchors[0]
@@ -239,12 +244,11 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
             for t in range(a + 1, b + 1):
                 phi[t] += e * (t - a) / span
             # position, with the corrected yaw: integrate, scale the steps by the travel
-            # ratio, spread the rest of the mismatch
+            # ratio (the path from a shrinks by r), spread the rest of the mismatch
             for t in range(a + 1, b + 1):
                 xz[t] = xz[t - 1] + _step(v[t - 1], phi[t])
             r = travel_ratio(raw[b, [1, 3]] - raw[a, [1, 3]], xz[b] - xz[a])
-            for t in range(a + 1, b + 1):
-                xz[t] = xz[t - 1] + r * _step(v[t - 1], phi[t])
+            xz[a + 1:b + 1] = xz[a] + r * (xz[a + 1:b + 1] - xz[a])
             err = raw[b, [1, 3]] - xz[b]
             paired = (a > lo and given[a - 1], b + 1 < hi and given[b + 1])
             for t in range(a + 1, b + 1):
@@ -258,8 +262,7 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
             xz[t] = xz[t + 1] - r0 * _step(v[t], phi[t + 1])
         last = anchors[-1]
         for t in range(last + 1, hi):  # forwards from the last given frame
-            phi[t] = phi[t - 1] + r1 * 2.0 * w[t - 1]
-            xz[t] = xz[t - 1] + r1 * _step(v[t - 1], phi[t])
+            _forward(phi, xz, w, v, t, r1)
         # height: the model's channel, shifted to meet the given frames
         d = {a: float(raw[a, 2] - h[a]) for a in anchors}
         for t in range(lo, hi):

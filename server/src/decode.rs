@@ -319,11 +319,13 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
     let mut xz = vec![[0.0f64; 2]; n];
     let mut shift = vec![0.0f64; n];
     let mut height = vec![0.0f64; n];
-    let forward = |phi: &mut [f64], xz: &mut [[f64; 2]], w: &[f64], v: &[[f64; 2]], t: usize| {
-        phi[t] = phi[t - 1] + 2.0 * w[t - 1];
-        let d = step(v[t - 1], phi[t]);
-        xz[t] = [xz[t - 1][0] + d[0], xz[t - 1][1] + d[1]];
-    };
+    // one step from t - 1 to t, turn and steps scaled by r (the travel ratio, or 1)
+    let forward =
+        |phi: &mut [f64], xz: &mut [[f64; 2]], w: &[f64], v: &[[f64; 2]], t: usize, r: f64| {
+            phi[t] = phi[t - 1] + r * 2.0 * w[t - 1];
+            let d = step(v[t - 1], phi[t]);
+            xz[t] = [xz[t - 1][0] + r * d[0], xz[t - 1][1] + r * d[1]];
+        };
     for (lo, hi) in runs(known) {
         let (w, v, h) = root_channels(raw, given, lo, hi);
         height[lo..hi].copy_from_slice(&h[lo..hi]);
@@ -333,7 +335,7 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
             phi[lo] = 0.0;
             xz[lo] = [0.0, 0.0];
             for t in lo + 1..hi {
-                forward(&mut phi, &mut xz, &w, &v, t);
+                forward(&mut phi, &mut xz, &w, &v, t, 1.0);
             }
             continue;
         };
@@ -353,17 +355,20 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
                 *p += e * (i + 1) as f64 / span;
             }
             // position, with the corrected yaw: integrate, scale the steps by the
-            // travel ratio, spread the rest of the mismatch
-            let integrate = |xz: &mut [[f64; 2]], r: f64| {
-                for t in a + 1..=b {
-                    let d = step(v[t - 1], phi[t]);
-                    xz[t] = [xz[t - 1][0] + r * d[0], xz[t - 1][1] + r * d[1]];
-                }
-            };
-            integrate(&mut xz, 1.0);
+            // travel ratio (the path from a shrinks by r), spread the rest of the mismatch
+            for t in a + 1..=b {
+                let d = step(v[t - 1], phi[t]);
+                xz[t] = [xz[t - 1][0] + d[0], xz[t - 1][1] + d[1]];
+            }
             let keyed = [at(raw, b, 1) - at(raw, a, 1), at(raw, b, 3) - at(raw, a, 3)];
             let r = travel_ratio(keyed, [xz[b][0] - xz[a][0], xz[b][1] - xz[a][1]]);
-            integrate(&mut xz, r);
+            let from = xz[a];
+            for p in &mut xz[a + 1..=b] {
+                *p = [
+                    from[0] + r * (p[0] - from[0]),
+                    from[1] + r * (p[1] - from[1]),
+                ];
+            }
             let err = [at(raw, b, 1) - xz[b][0], at(raw, b, 3) - xz[b][1]];
             let paired = (a > lo && given[a - 1], b + 1 < hi && given[b + 1]);
             for (i, p) in xz[a + 1..=b].iter_mut().enumerate() {
@@ -388,9 +393,7 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
         }
         for t in last + 1..hi {
             // forwards from the last given frame
-            phi[t] = phi[t - 1] + r1 * 2.0 * w[t - 1];
-            let d = step(v[t - 1], phi[t]);
-            xz[t] = [xz[t - 1][0] + r1 * d[0], xz[t - 1][1] + r1 * d[1]];
+            forward(&mut phi, &mut xz, &w, &v, t, r1);
         }
         // height: the model's channel, shifted to meet the given frames
         let d = |a: usize| at(raw, a, 2) - h[a];
