@@ -3,8 +3,9 @@ order (docs/contract.md section 7).
 
 1. ``pmg.decode``: root yaw, XZ and height from the velocity channels, anchored to the
    given frames; joints from ric, smoothed over time (``pmg.smooth``); then
-   ``pmg.trust``: between two keyframes the model's poses give way to the keyframes'
-   interpolation as far as the model does not carry the keyframes' poses on;
+   ``pmg.trust``: as far as the model does not carry the keyframes' poses on, its poses
+   give way to the keyframes' (their interpolation between two, beyond the ends the
+   keyframe's own pose while the body stays near it);
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot

@@ -34,7 +34,8 @@ output stages rerun; joint error in cm at 2 / 4 / 8 given frames):
   / 14.2); K = 1: 40.7 / 24.4 / 13.8, then 40.4 / 23.3 / 12.8, then 39.6 / 22.8 / 12.7.
   The planted-foot slide at K = 1 (all given counts) went from 0.153 to 0.135 m/s (real
   0.072), the all-joint acceleration at 2 given frames (K = 3) from 8.7 to 4.2 m/s^2
-  (real 3.7), the root acceleration (all given counts) from 3.16 to 1.91 (real 2.28).
+  (real 3.7), the root acceleration (K = 3, all given counts) from 3.16 to 1.91 (real
+  2.28).
 - Bandai test takes, K = 3: 15.7 / 8.4 / 6.9 throughout; slide 0.162 to 0.169 m/s.
 - The thresholds 10-25, 12-30 and 15-35 degrees measured the same to 0.1 cm on CMU;
   15-35 kept the Bandai slide (0.18 m/s at 4 given frames against 0.23 with 10-25).

@@ -3,9 +3,10 @@
 //!
 //! 1. [`decode`](crate::decode): root yaw, XZ and height from the velocity channels,
 //!    anchored to the given frames; joints from ric, smoothed over time
-//!    ([`smooth`](crate::smooth)); then [`trust`](crate::trust): between two keyframes
-//!    the model's poses give way to the keyframes' interpolation as far as the model does
-//!    not carry the keyframes' poses on;
+//!    ([`smooth`](crate::smooth)); then [`trust`](crate::trust): as far as the model
+//!    does not carry the keyframes' poses on, its poses give way to the keyframes' (their
+//!    interpolation between two, beyond the ends the keyframe's own pose while the body
+//!    stays near it);
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
 //! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
