@@ -15,11 +15,18 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   arrives at b exactly. Before the first given frame the path is integrated backwards
   from it, after the last forwards;
 - the steps between two given frames are scaled by the travel ratio
-  (``travel_ratio``: the given frames' displacement against the model's integrated one,
-  at most 1) before the mismatch is spread; beyond the first (last) given frame the steps
-  and the turn are scaled by the ratio of the first (last) span with a generated frame
-  inside. On motion it does not know, the model walks where the keyframes stand (a punch,
-  a sword fight) and walks on past the last keyframe. On 33 windows of CMU clips, which it
+  (``travel_ratio``: the given frames' displacement projected on the model's integrated
+  one, as a share of it, in [0, 1]) before the mismatch is spread; beyond the first
+  (last) given frame the steps and the turn are scaled by the ratio of the first (last)
+  span with a generated frame inside. On motion it does not know, the model walks where
+  the keyframes stand (a punch, a sword fight), or another way than they go, and walks
+  on past the last keyframe. With the length ratio alone (``|k| / |m|``, at most 1) a
+  span walked across or against the keyframes' way kept its steps; projected, the joint
+  error on the CMU windows (the default model, cached samples of pmg-eval's seed-0
+  placements, K = 1 / 3) went from 39.6 / 38.2 to 34.6 / 36.4 cm at 2 given frames
+  (lerp 39.8), 22.8 / 21.0 to 21.4 / 20.7 at 4 (lerp 23.7), 12.5 / 12.6 to 12.3 / 12.4 at
+  8; on the Bandai test takes 16.0 / 15.7 to 15.8 / 15.4 at 2, 8.8 / 8.4 unchanged at 4.
+  Before that, on 33 windows of CMU clips, which it
   never saw (models/scripts/cmu_clip_folder.py; K = 3, 2 placements each, the same
   samples throughout), the joint error at 2 given frames went from 67.1 to 42.2 cm with
   the steps scaled beyond the ends, 41.6 with them scaled between given frames too (lerp
@@ -184,12 +191,19 @@ def ease(u: float, paired: tuple[bool, bool]) -> float:
 
 def travel_ratio(keyframes: np.ndarray, model: np.ndarray) -> float:
     """How much of the model's travel between two given frames the given frames confirm:
-    ``|keyframes| / |model|`` (their XZ displacement against the model's integrated one)
-    when the model travels further, else 1. On motion the model does not know it walks
-    where the keyframes stand (a punch, a sword fight); scaled by this, its steps keep
-    their shape and lose the distance the keyframes do not show."""
-    k, m = float(np.hypot(*keyframes)), float(np.hypot(*model))
-    return k / m if m > k else 1.0
+    the projection of their XZ displacement on the model's integrated one, as a share of
+    the model's (``k . m / |m|^2``), clipped to [0, 1]. On motion the model does not know
+    it walks where the keyframes stand (a punch, a sword fight), or walks the wrong way;
+    scaled by this, its steps keep their shape and lose the part of the distance the
+    keyframes do not show: all of it when it walks across or against their displacement
+    (the path is then the keyframes' straight line), ``|k| / |m|`` when it walks their way
+    but further. A model that does not move (``|m|`` below 1 micrometre) keeps its
+    steps."""
+    k, m = np.asarray(keyframes, dtype=np.float64), np.asarray(model, dtype=np.float64)
+    mm = float(m @ m)
+    if mm < 1e-12:
+        return 1.0
+    return float(np.clip((k @ m) / mm, 0.0, 1.0))
 
 
 def _step(v: np.ndarray, phi: float) -> np.ndarray:

@@ -316,9 +316,13 @@ def test_a_span_leaving_a_consecutive_pair_keeps_its_velocity():
 
 
 def test_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show():
-    assert decode.travel_ratio(np.array([0.5, 0.0]), np.array([0.0, 2.0])) == pytest.approx(0.25)
-    assert decode.travel_ratio(np.array([3.0, 4.0]), np.array([0.0, 2.0])) == 1.0  # never more
-    assert decode.travel_ratio(np.zeros(2), np.zeros(2)) == 1.0
+    ratio = decode.travel_ratio
+    assert ratio(np.array([0.0, 0.5]), np.array([0.0, 2.0])) == pytest.approx(0.25)  # their way, shorter
+    assert ratio(np.array([0.3, 0.4]), np.array([0.0, 2.0])) == pytest.approx(0.2)  # k . m / |m|^2
+    assert ratio(np.array([0.5, 0.0]), np.array([0.0, 2.0])) == 0.0  # across them
+    assert ratio(np.array([0.0, -0.5]), np.array([0.0, 2.0])) == 0.0  # against them
+    assert ratio(np.array([3.0, 4.0]), np.array([0.0, 2.0])) == 1.0  # never more
+    assert ratio(np.zeros(2), np.zeros(2)) == 1.0
     n = 60
     raw = _raw_still(n, _pose())
     raw[:, 4] = 0.0
@@ -326,14 +330,19 @@ def test_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show():
     given = np.zeros(n, bool)
     given[[10, 30]] = True
     raw[10, 0:4] = [0.0, 0.0, 0.9, 0.0]
-    raw[30, 0:4] = [0.0, 0.5, 0.9, 0.0]  # the given frames: 0.5 m sideways in 20 frames
+    raw[30, 0:4] = [0.0, 0.3, 0.9, 0.4]  # the given frames: 0.5 m, forward and sideways, in 20 frames
     _, root, _ = decode.decode_root(raw, given)
-    # between them the steps are scaled by 0.5 / 2 and the rest spread: a straight line
-    np.testing.assert_allclose(root[10:31, 0], 0.5 * np.arange(21) / 20, atol=1e-12)
-    np.testing.assert_allclose(root[10:31, 2], 0.0, atol=1e-12)
+    # between them the steps are scaled by 0.4 * 2 / 2^2 and the rest spread: a straight line
+    np.testing.assert_allclose(root[10:31, 0], 0.3 * np.arange(21) / 20, atol=1e-12)
+    np.testing.assert_allclose(root[10:31, 2], 0.4 * np.arange(21) / 20, atol=1e-12)
     # beyond them the model's steps, scaled by the same ratio
-    np.testing.assert_allclose(np.diff(root[30:, 2]), 0.025, atol=1e-12)
-    np.testing.assert_allclose(np.diff(root[:11, 2]), 0.025, atol=1e-12)
+    np.testing.assert_allclose(np.diff(root[30:, 2]), 0.02, atol=1e-12)
+    np.testing.assert_allclose(np.diff(root[:11, 2]), 0.02, atol=1e-12)
+    # given frames sideways of the model's walk: beyond them it stands
+    raw[30, 0:4] = [0.0, 0.5, 0.9, 0.0]
+    _, root, _ = decode.decode_root(raw, given)
+    np.testing.assert_allclose(root[30:, [0, 2]] - [0.5, 0.0], 0.0, atol=1e-12)
+    np.testing.assert_allclose(root[:11, [0, 2]], 0.0, atol=1e-12)
     # given frames that stand still: beyond them the model neither walks nor turns
     raw[:, 4] = 0.01
     raw[30, 0:4] = raw[10, 0:4]
@@ -565,3 +574,4 @@ def test_untrusted_keyframes_pull_the_poses_between_them_to_their_interpolation(
     u = 2 / 6
     np.testing.assert_allclose(half[4], toward(4, 1 - u, (1 - u) * local(joints[2]) + u * local(joints[8])),
                                atol=1e-12)
+

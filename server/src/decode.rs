@@ -15,7 +15,8 @@
 //!   given frame and arrives at the next exactly; before the first given frame it is
 //!   integrated backwards from it, after the last forwards;
 //! - the steps between two given frames are scaled by the travel ratio
-//!   ([`travel_ratio`]: the given frames' displacement against the model's, at most 1)
+//!   ([`travel_ratio`]: the given frames' displacement projected on the model's, as a
+//!   share of it, in [0, 1])
 //!   before the mismatch is spread, and beyond the first (last) given frame the steps
 //!   and the turn by the ratio of the first (last) span with a generated frame inside.
 //!   On motion it does not know the model walks where the keyframes stand (the
@@ -168,17 +169,18 @@ pub fn runs(mask: &[bool]) -> Vec<(usize, usize)> {
 }
 
 /// How much of the model's travel between two given frames the given frames confirm:
-/// `|keyed| / |model|` (their XZ displacement against the model's integrated one) when
-/// the model travels further, else 1 (`pmg.decode.travel_ratio`). On motion the model
-/// does not know it walks where the keyframes stand; scaled by this, its steps keep
-/// their shape and lose the distance the keyframes do not show.
+/// the projection of their XZ displacement on the model's integrated one, as a share of
+/// the model's (`k . m / |m|^2`), clipped to [0, 1] (`pmg.decode.travel_ratio`). On
+/// motion the model does not know it walks where the keyframes stand, or the wrong way;
+/// scaled by this, its steps keep their shape and lose the part of the distance the
+/// keyframes do not show (all of it across or against their displacement). A model that
+/// does not move (`|m|` below 1 micrometre) keeps its steps.
 pub fn travel_ratio(keyed: [f64; 2], model: [f64; 2]) -> f64 {
-    let (k, m) = (keyed[0].hypot(keyed[1]), model[0].hypot(model[1]));
-    if m > k {
-        k / m
-    } else {
-        1.0
+    let mm = model[0] * model[0] + model[1] * model[1];
+    if mm < 1e-12 {
+        return 1.0;
     }
+    ((keyed[0] * model[0] + keyed[1] * model[1]) / mm).clamp(0.0, 1.0)
 }
 
 /// The share `f(u)` of a span's XZ mismatch added at `u = (t - a) / (b - a)`: linear,
@@ -557,8 +559,12 @@ mod tests {
 
     #[test]
     fn the_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show() {
-        assert!((travel_ratio([0.5, 0.0], [0.0, 2.0]) - 0.25).abs() < 1e-15);
-        assert_eq!(travel_ratio([3.0, 4.0], [0.0, 2.0]), 1.0);
+        let close = |x: f64, y: f64| (x - y).abs() < 1e-15;
+        assert!(close(travel_ratio([0.0, 0.5], [0.0, 2.0]), 0.25)); // their way, shorter
+        assert!(close(travel_ratio([0.3, 0.4], [0.0, 2.0]), 0.2)); // k . m / |m|^2
+        assert_eq!(travel_ratio([0.5, 0.0], [0.0, 2.0]), 0.0); // across them
+        assert_eq!(travel_ratio([0.0, -0.5], [0.0, 2.0]), 0.0); // against them
+        assert_eq!(travel_ratio([3.0, 4.0], [0.0, 2.0]), 1.0); // never more
         assert_eq!(travel_ratio([0.0; 2], [0.0; 2]), 1.0);
         let n = 40;
         let mut raw = frames(n);
@@ -568,16 +574,31 @@ mod tests {
         let mut given = vec![false; n];
         given[10] = true;
         given[30] = true;
-        set(&mut raw, 30, 1, 0.5); // the given frames: 0.5 m sideways in 20 frames
+        // the given frames: 0.5 m, forward and sideways, in 20 frames
+        set(&mut raw, 30, 1, 0.3);
+        set(&mut raw, 30, 3, 0.4);
         let r = decode_root(&raw, &given, &vec![true; n]);
-        // between them a straight line; beyond them the model's steps times 0.5 / 2
+        // between them a straight line; beyond them the model's steps times 0.4 * 2 / 2^2
         for t in 10..=30 {
-            assert!((r.root[t][0] - 0.5 * (t - 10) as f64 / 20.0).abs() < 1e-6);
-            assert!(r.root[t][2].abs() < 1e-6, "{t}: {:?}", r.root[t]);
+            let u = (t - 10) as f64 / 20.0;
+            assert!((r.root[t][0] - 0.3 * u).abs() < 1e-6);
+            assert!(
+                (r.root[t][2] - 0.4 * u).abs() < 1e-6,
+                "{t}: {:?}",
+                r.root[t]
+            );
         }
         for t in (1..10).chain(31..n) {
+            assert!((r.root[t][2] - r.root[t - 1][2] - 0.02).abs() < 1e-6, "{t}");
+        }
+        // given frames sideways of the model's walk: beyond them it stands
+        set(&mut raw, 30, 1, 0.5);
+        set(&mut raw, 30, 3, 0.0);
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        for t in (0..=10).chain(30..n) {
+            let x = if t >= 30 { 0.5 } else { 0.0 };
             assert!(
-                (r.root[t][2] - r.root[t - 1][2] - 0.025).abs() < 1e-6,
+                (r.root[t][0] - x).abs() < 1e-9 && r.root[t][2].abs() < 1e-9,
                 "{t}"
             );
         }
