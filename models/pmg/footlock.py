@@ -10,24 +10,12 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    height: the channel alone leaves a foot that skims the floor unlocked, and on clips
    the model never saw that was most of the slide (a foot under 5 cm with the channel
    off: 10% of the planted pairs, at 1.5 m/s);
-2. each span pins the joint's XZ: when the span holds no given frame, at the point
-   nearest its mean XZ over the span that the leg reaches from the hip at every frame of
-   the span (``reachable_pin``; the mean itself when no point is in reach throughout).
-   Why: the model's body moves on over a planted foot, the track of the foot drifts
-   with it, and the mean of that track was often out of the leg's reach at the span's
-   first or last frames, so the span was cut and the foot slid in the gap (77 to 86% of
-   the planted-foot slide of text-only walks and of the CMU windows at 1 given frame,
-   at 1.1 to 1.4 m/s). With the reachable pin, on cached samples of the default model
-   (K = 1 / 3): CMU windows at 1 given frame 0.351 / 0.229 to 0.293 / 0.196 m/s, Bandai
-   test takes at 2 given frames 0.171 / 0.159 to 0.138 / 0.135; text only (120 frames,
-   K = 3, 4 seeds) "a person walks forward" 0.43 to 0.37, "... femininely" 0.80 to
-   0.52, "... in a circle" 0.48 to 0.35, "... like an old person" 0.52 to 0.34, "a
-   person jogs forward" 1.11 to 1.09. The joint errors moved by 0.1 cm at most.
-   When the span holds given frames, at the given frames' positions (so a keyframe is
-   never moved), held before the first and after the last and moving linearly from one
-   to the next (a keyframe is a pose of the user's take: where its feet stand is fact,
-   and with one pin the foot jumped to each later keyframe and back). Heights are left
-   as they are. A pin the leg cannot reach from the hip at some
+2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
+   given frame; else at the given frames' positions (so a keyframe is never moved),
+   held before the first and after the last and moving linearly from one to the next
+   (a keyframe is a pose of the user's take: where its feet stand is fact, and with
+   one pin the foot jumped to each later keyframe and back). Heights are left as they
+   are. A pin the leg cannot reach from the hip at some
    frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
    ball of the foot) ends the span before k, and the rest of it is a new span from k +
    2 BLEND (so the foot blends out of the first pin and into the next; when k is the
@@ -61,65 +49,15 @@ CONTACT_ON = 0.5
 # (hip, knee, ankle, foot, contact column of ankle, contact column of foot), per leg
 LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
 REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
-PIN_MARGIN = 1.0 - 1e-6  # a pin is chosen within this share of the horizontal reach
 
 
-def reachable_pin(target: np.ndarray, centres: np.ndarray, radii: np.ndarray) -> np.ndarray | None:
-    """The point [2] nearest ``target`` [2] within every disc (``centres`` [n, 2],
-    ``radii`` [n]), or None when they share no point. The nearest point of an
-    intersection of discs is the target itself, the target's projection on one disc's
-    circle, or a point where two circles cross (at most two constraints are active in
-    the plane): every such candidate inside all the discs is tried, the nearest wins."""
-    def inside(x):
-        return bool(np.all(np.hypot(x[0] - centres[:, 0], x[1] - centres[:, 1]) <= radii + 1e-12))
-
-    if inside(target):
-        return target.copy()
-    best, best_d = None, np.inf
-
-    def consider(x):
-        nonlocal best, best_d
-        d = float(np.hypot(*(x - target)))
-        if d < best_d and inside(x):
-            best, best_d = x, d
-
-    n = len(centres)
-    for i in range(n):
-        v = target - centres[i]
-        d = float(np.hypot(*v))
-        if d > 1e-12:
-            consider(centres[i] + v / d * radii[i])
-    for i in range(n):
-        for j in range(i + 1, n):
-            v = centres[j] - centres[i]
-            d = float(np.hypot(*v))
-            if d < 1e-9 or d > radii[i] + radii[j] or d < abs(radii[i] - radii[j]):
-                continue  # the same centre, or circles that do not cross
-            a = (radii[i] ** 2 - radii[j] ** 2 + d * d) / (2.0 * d)
-            h = float(np.sqrt(max(radii[i] ** 2 - a * a, 0.0)))
-            m = centres[i] + v * (a / d)
-            perp = np.array([-v[1], v[0]]) / d
-            consider(m + h * perp)
-            consider(m - h * perp)
-    return best
-
-
-def _pins(p: np.ndarray, given: np.ndarray, lo: int, hi: int, hip: np.ndarray, reach: np.ndarray) -> np.ndarray:
-    """A span's pin per frame [hi - lo, 2]. With no given frame in it: the point nearest
-    the joint's mean XZ over the span that the leg reaches at every frame of it (its hip's
-    XZ within the horizontal reach ``sqrt(reach^2 - dy^2)``, dy the joint's height below
-    the hip; ``reachable_pin``), the mean itself when there is none (the span is then cut,
-    ``spans``). Else the given frames' XZ, held before the first and after the last and
+def _pins(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
+    """A span's pin per frame [hi - lo, 2]: the mean XZ over the span when it holds no
+    given frame; else the given frames' XZ, held before the first and after the last and
     linear between two of them."""
     g = [t for t in range(lo, hi) if given[t]]
     if not g:
-        mean = p[lo:hi][:, [0, 2]].mean(axis=0)
-        dy = p[lo:hi, 1] - hip[lo:hi, 1]
-        r2 = reach[lo:hi] ** 2 - dy * dy
-        pin = None
-        if np.all(r2 > 0):
-            pin = reachable_pin(mean, hip[lo:hi][:, [0, 2]], np.sqrt(r2) * PIN_MARGIN)
-        return np.repeat((mean if pin is None else pin)[None], hi - lo, axis=0)
+        return np.repeat(p[lo:hi][:, [0, 2]].mean(axis=0)[None], hi - lo, axis=0)
     t = np.arange(lo, hi)
     return np.stack([np.interp(t, g, p[g, c]) for c in (0, 2)], axis=-1)
 
@@ -137,7 +75,7 @@ def spans(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray
         lo, hi = todo.pop()
         if lo >= hi:
             continue
-        pin = _pins(p, given, lo, hi, hip, reach)
+        pin = _pins(p, given, lo, hi)
         far = [t for t in range(lo, hi)
                if np.linalg.norm(np.array([pin[t - lo, 0], p[t, 1], pin[t - lo, 1]]) - hip[t]) > reach[t]]
         if not far:

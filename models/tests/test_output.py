@@ -387,55 +387,6 @@ def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():
             np.testing.assert_allclose(out[lo:hi, ankle][:, [0, 2]], np.broadcast_to(pin, (hi - lo, 2)), atol=1e-6)
 
 
-def test_reachable_pin_is_the_nearest_point_every_disc_holds():
-    pin = footlock.reachable_pin
-    c = np.array([[0.0, 0.0], [1.0, 0.0]])
-    # inside both: the target itself
-    np.testing.assert_array_equal(pin(np.array([0.5, 0.1]), c, np.array([0.6, 0.6])), [0.5, 0.1])
-    # outside one disc only: its projection on that circle
-    np.testing.assert_allclose(pin(np.array([-0.5, 0.0]), c, np.array([2.0, 0.8])), [0.2, 0.0], atol=1e-12)
-    # outside both, the nearest shared point where the circles cross: (0.5, +-0.3)
-    np.testing.assert_allclose(pin(np.array([0.5, 2.0]), c, np.array([np.hypot(0.5, 0.3)] * 2)), [0.5, 0.3],
-                               atol=1e-12)
-    # the answer against a brute-force search over a grid of the shared region
-    rng = np.random.default_rng(3)
-    for _ in range(20):
-        cs = rng.normal(0, 0.2, (5, 2))
-        rs = rng.uniform(0.4, 0.7, 5)
-        target = rng.normal(0, 1.0, 2)
-        x = pin(target, cs, rs)
-        g = np.stack(np.meshgrid(np.linspace(-1, 1, 401), np.linspace(-1, 1, 401)), -1).reshape(-1, 2)
-        ok = np.all(np.linalg.norm(g[:, None] - cs[None], axis=-1) <= rs, axis=1)
-        if not ok.any():
-            continue
-        assert x is not None
-        assert np.all(np.linalg.norm(x - cs, axis=-1) <= rs + 1e-9)
-        assert np.linalg.norm(x - target) <= np.linalg.norm(g[ok] - target, axis=-1).min() + 1e-9
-    # discs that share no point
-    assert pin(np.zeros(2), c, np.array([0.3, 0.3])) is None
-
-
-def test_a_span_the_mean_pin_cannot_hold_keeps_a_pin_the_leg_reaches():
-    """The body glides 0.6 m over a planted ankle whose track drifts along 0.35 m ahead of
-    the hip: pinned at its mean XZ (0.65 m ahead of the first frame's hip) the leg would
-    not reach it at the start and the span would be cut; the nearest pin within reach at
-    every frame holds the whole span."""
-    n = 12
-    hip = np.zeros((n, 3))
-    hip[:, 1] = 0.8
-    hip[:, 2] = np.linspace(0.0, 0.6, n)
-    p = hip.copy()
-    p[:, 1] = 0.0
-    p[:, 2] += 0.35
-    reach = np.full(n, np.hypot(0.8, 0.42))  # 0.42 m of horizontal reach
-    (lo, hi, pin), = footlock.spans(p, np.ones(n), np.zeros(n, bool), hip, reach)
-    assert (lo, hi) == (0, n)
-    # the point of the shared region [0.18, 0.42] nearest the mean 0.65: 0.42 (less the margin)
-    np.testing.assert_allclose(pin, np.broadcast_to([0.0, 0.42], (n, 2)), atol=1e-6)
-    # the mean alone is out of reach at frame 0: without the reachable pin the span is cut
-    assert np.hypot(0.8, p[:, 2].mean() - hip[0, 2]) > reach[0]
-
-
 def test_smoothing_removes_frame_rate_jitter_keeps_a_steady_motion_and_the_keyframes():
     rng = np.random.default_rng(6)
     n = 60

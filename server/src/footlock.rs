@@ -9,10 +9,7 @@
 //! [`CONTACT_ON`], or the joint is within the bundle's contact height of the floor, the
 //! rule that labels the given frames' contacts; the channel alone left feet that skim
 //! the floor unlocked, most of the slide on clips the model never saw); each span
-//! pins the joint's XZ at the point nearest its mean over the span that the leg reaches
-//! from the hip at every frame of it ([`reachable_pin`]; the mean when there is none:
-//! a mean pin was often out of reach at a span's ends, and the foot slid in the cut;
-//! `pmg.footlock`'s docstring has the figures), or, when the span holds given
+//! pins the joint's XZ at its mean over the span, or, when the span holds given
 //! frames, at their positions (so a keyframe never moves): held before the first and
 //! after the last, linear from one to the next. A pin the leg cannot reach from the
 //! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
@@ -40,73 +37,14 @@ pub const BLEND: usize = 3;
 pub const CONTACT_ON: f64 = 0.5;
 /// An ankle target is kept within this share of thigh + shin.
 pub const REACH: f64 = 1.0 - 1e-6;
-/// A pin is chosen within this share of the leg's horizontal reach (`pmg.footlock`).
-pub const PIN_MARGIN: f64 = 1.0 - 1e-6;
 /// Per leg: hip, knee, ankle, foot, and the contact columns (of the 4) of ankle and foot.
 pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
     [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
 
-/// The point nearest `target` within every disc (`centres`, `radii`), or None when they
-/// share no point (`pmg.footlock.reachable_pin`): the target itself, its projection on
-/// one disc's circle, or a point where two circles cross (at most two constraints are
-/// active in the plane); every such candidate inside all the discs is tried, the
-/// nearest wins.
-pub fn reachable_pin(target: [f64; 2], centres: &[[f64; 2]], radii: &[f64]) -> Option<[f64; 2]> {
-    let inside = |x: [f64; 2]| {
-        centres
-            .iter()
-            .zip(radii)
-            .all(|(c, &r)| (x[0] - c[0]).hypot(x[1] - c[1]) <= r + 1e-12)
-    };
-    if inside(target) {
-        return Some(target);
-    }
-    let mut best: Option<([f64; 2], f64)> = None;
-    let mut consider = |x: [f64; 2]| {
-        let d = (x[0] - target[0]).hypot(x[1] - target[1]);
-        if best.is_none_or(|(_, bd)| d < bd) && inside(x) {
-            best = Some((x, d));
-        }
-    };
-    for (c, &r) in centres.iter().zip(radii) {
-        let v = [target[0] - c[0], target[1] - c[1]];
-        let d = v[0].hypot(v[1]);
-        if d > 1e-12 {
-            consider([c[0] + v[0] / d * r, c[1] + v[1] / d * r]);
-        }
-    }
-    for i in 0..centres.len() {
-        for j in i + 1..centres.len() {
-            let (ci, cj, ri, rj) = (centres[i], centres[j], radii[i], radii[j]);
-            let v = [cj[0] - ci[0], cj[1] - ci[1]];
-            let d = v[0].hypot(v[1]);
-            if d < 1e-9 || d > ri + rj || d < (ri - rj).abs() {
-                continue; // the same centre, or circles that do not cross
-            }
-            let a = (ri * ri - rj * rj + d * d) / (2.0 * d);
-            let h = (ri * ri - a * a).max(0.0).sqrt();
-            let m = [ci[0] + v[0] * (a / d), ci[1] + v[1] * (a / d)];
-            let perp = [-v[1] / d, v[0] / d];
-            consider([m[0] + h * perp[0], m[1] + h * perp[1]]);
-            consider([m[0] - h * perp[0], m[1] - h * perp[1]]);
-        }
-    }
-    best.map(|(x, _)| x)
-}
-
-/// A span's pin per frame lo..hi (`pmg.footlock._pins`). With no given frame in it: the
-/// point nearest the joint's mean XZ over the span that the leg reaches at every frame
-/// (the hip's XZ within `sqrt(reach^2 - dy^2)`, dy the joint's height below the hip;
-/// [`reachable_pin`]), the mean itself when there is none (the span is then cut). Else
-/// the given frames' XZ, held before the first and after the last, linear between two.
-fn pins_of(
-    p: &[[f64; 3]],
-    given: &[bool],
-    lo: usize,
-    hi: usize,
-    hip: &[[f64; 3]],
-    reach: &[f64],
-) -> Vec<[f64; 2]> {
+/// A span's pin per frame (`pmg.footlock._pins`): the mean XZ over the span when it
+/// holds no given frame; else the given frames' XZ, held before the first and after the
+/// last and linear between two of them.
+fn pins_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> Vec<[f64; 2]> {
     let xz = |t: usize| [p[t][0], p[t][2]];
     let g: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
     if g.is_empty() {
@@ -114,18 +52,7 @@ fn pins_of(
             .iter()
             .fold((0.0, 0.0), |(x, z), q| (x + q[0], z + q[2]));
         let k = (hi - lo) as f64;
-        let mean = [sx / k, sz / k];
-        let r2: Vec<f64> = (lo..hi)
-            .map(|t| reach[t] * reach[t] - (p[t][1] - hip[t][1]).powi(2))
-            .collect();
-        let pin = if r2.iter().all(|&r| r > 0.0) {
-            let centres: Vec<[f64; 2]> = (lo..hi).map(|t| [hip[t][0], hip[t][2]]).collect();
-            let radii: Vec<f64> = r2.iter().map(|r| r.sqrt() * PIN_MARGIN).collect();
-            reachable_pin(mean, &centres, &radii)
-        } else {
-            None
-        };
-        return vec![pin.unwrap_or(mean); hi - lo];
+        return vec![[sx / k, sz / k]; hi - lo];
     }
     (lo..hi)
         .map(|t| match g.iter().position(|&f| f > t) {
@@ -160,7 +87,7 @@ pub fn spans(
         if lo >= hi {
             continue;
         }
-        let pin = pins_of(p, given, lo, hi, hip, reach);
+        let pin = pins_of(p, given, lo, hi);
         let far = (lo..hi).find(|&t| {
             let q = pin[t - lo];
             norm(sub([q[0], p[t][1], q[1]], hip[t])) > reach[t]
@@ -434,48 +361,6 @@ mod tests {
             assert!(
                 pair[1].0 >= pair[0].1 + 2 * BLEND,
                 "{pair:?}: room to blend out and in"
-            );
-        }
-    }
-
-    #[test]
-    fn the_reachable_pin_is_the_nearest_point_every_disc_holds() {
-        let c = [[0.0, 0.0], [1.0, 0.0]];
-        let close =
-            |x: [f64; 2], y: [f64; 2]| (x[0] - y[0]).abs() < 1e-12 && (x[1] - y[1]).abs() < 1e-12;
-        // inside both: the target itself
-        assert_eq!(reachable_pin([0.5, 0.1], &c, &[0.6, 0.6]), Some([0.5, 0.1]));
-        // outside one disc only: its projection on that circle
-        assert!(close(
-            reachable_pin([-0.5, 0.0], &c, &[2.0, 0.8]).unwrap(),
-            [0.2, 0.0]
-        ));
-        // outside both: the nearer point where the circles cross, (0.5, 0.3)
-        let r = 0.5f64.hypot(0.3);
-        assert!(close(
-            reachable_pin([0.5, 2.0], &c, &[r, r]).unwrap(),
-            [0.5, 0.3]
-        ));
-        // discs that share no point
-        assert_eq!(reachable_pin([0.0, 0.0], &c, &[0.3, 0.3]), None);
-    }
-
-    #[test]
-    fn a_span_the_mean_pin_cannot_hold_keeps_a_pin_the_leg_reaches() {
-        // The body glides 0.6 m over an ankle whose track drifts along 0.35 m ahead of
-        // the hip: its mean is out of reach at frame 0, the nearest reachable pin is not.
-        let n = 12;
-        let hip: Vec<[f64; 3]> = (0..n).map(|t| [0.0, 0.8, 0.6 * t as f64 / 11.0]).collect();
-        let p: Vec<[f64; 3]> = hip.iter().map(|h| [0.0, 0.0, h[2] + 0.35]).collect();
-        let reach = vec![0.8f64.hypot(0.42); n]; // 0.42 m of horizontal reach
-        let s = spans(&p, &vec![1.0; n], &vec![false; n], &hip, &reach);
-        assert_eq!(s.len(), 1, "{s:?}");
-        let (lo, hi, pins) = &s[0];
-        assert_eq!((*lo, *hi), (0, n));
-        for pin in pins {
-            assert!(
-                pin[0].abs() < 1e-9 && (pin[1] - 0.42).abs() < 1e-6,
-                "{pin:?}"
             );
         }
     }
