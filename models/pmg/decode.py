@@ -26,8 +26,8 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   placements, K = 1 / 3) went from 39.6 / 38.2 to 34.6 / 36.4 cm at 2 given frames
   (lerp 39.8), 22.8 / 21.0 to 21.4 / 20.7 at 4 (lerp 23.7), 12.5 / 12.6 to 12.3 / 12.4 at
   8; on the Bandai test takes 16.0 / 15.7 to 15.8 / 15.4 at 2, 8.8 / 8.4 unchanged at 4.
-  Before that, on 33 windows of CMU clips, which it
-  never saw (models/scripts/cmu_clip_folder.py; K = 3, 2 placements each, the same
+  When the length ratio came in (against no ratio), on 33 windows of CMU clips, which
+  it never saw (models/scripts/cmu_clip_folder.py; K = 3, 2 placements each, the same
   samples throughout), the joint error at 2 given frames went from 67.1 to 42.2 cm with
   the steps scaled beyond the ends, 41.6 with them scaled between given frames too (lerp
   41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4). On the Bandai test takes: 18.1

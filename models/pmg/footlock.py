@@ -15,7 +15,9 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    held before the first and after the last and moving linearly from one to the next
    (a keyframe is a pose of the user's take: where its feet stand is fact, and with
    one pin the foot jumped to each later keyframe and back). Heights are left as they
-   are. A pin the leg cannot reach from the hip at some
+   are. (A pin at the point nearest the mean that the leg reaches throughout the span
+   kept more spans whole and the slide fell, but the FID of text-only motions rose from
+   0.097 to 0.117: docs/default-model.md.) A pin the leg cannot reach from the hip at some
    frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
    ball of the foot) ends the span before k, and the rest of it is a new span from k +
    2 BLEND (so the foot blends out of the first pin and into the next; when k is the
