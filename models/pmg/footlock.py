@@ -20,15 +20,23 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    0.097 to 0.117: docs/default-model.md.) A pin the leg cannot reach from the hip at some
    frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
    ball of the foot) ends the span before k, and the rest of it is a new span from k +
-   2 BLEND (so the foot blends out of the first pin and into the next; when k is the
-   span's first frame the span is halved instead): where the model
+   2 BLEND (the foot goes from the first pin to the next over the gap, step 3; when k
+   is the span's first frame the span is halved instead): where the model
    moves the body away over a planted foot (keyframes that carry the root far) the foot
    lets go instead of dragging the leg out straight behind it;
-3. a weight w per frame: 1 inside a span, falling linearly to 0 over ``BLEND`` frames
-   on either side (the nearest span's pin), 0 at every given frame;
-4. the joint's displacement is ``w * (pin - p)`` in XZ. An ankle that is not pinned
-   follows its pinned ball of the foot and the other way round, so that the foot moves as
-   one: ``ankle target = ankle + d_ankle + (1 - w_ankle) d_foot`` and likewise;
+3. the joint's XZ displacement: ``pin - p`` inside a span, 0 at every given frame (a
+   keyframe is never moved); between two of these anchors at most ``2 BRIDGE`` frames
+   apart (a step's swing) it goes from the one's to the other's along a smoothstep, and
+   otherwise fades out from the nearer along one over ``BRIDGE`` frames (the weight w,
+   1 in a span and 0 at a given frame, goes the same way). A lock that let go over 3
+   frames, linearly, snapped the foot back onto the model's track after every step
+   and onto the next pin before it: on pmg-quality's first replication (96 samples,
+   cached, the output stages rerun) the all-joint acceleration was 5.55 / 6.06 m/s^2
+   at 0 / 2 given frames against 4.16 / 4.77 with this (real 3.96), and the FID 0.097 /
+   0.071 against 0.091 / 0.062;
+4. an ankle that is not pinned follows its pinned ball of the foot and the other way
+   round, so that the foot moves as one: ``ankle target = ankle + d_ankle + (1 -
+   w_ankle) d_foot`` and likewise;
 5. two-bone IK puts the ankle on its target with the hip fixed, thigh and shin lengths
    kept and the knee in the plane of hip, target and the old knee (the knee keeps
    pointing where it pointed); the foot bone then points at its target with its length
@@ -46,7 +54,10 @@ import numpy as np
 from .decode import runs
 from .motion import FOOT_CONTACT_JOINTS
 
-BLEND = 3  # frames over which a lock blends in before a span and out after it
+BLEND = 3  # a span cut by the reach rule goes on 2 BLEND frames after the cut
+#: Frames over which a lock's displacement fades out beyond a span; two anchors (span
+#: frames or given frames) at most 2 BRIDGE frames apart are bridged instead.
+BRIDGE = 8
 CONTACT_ON = 0.5
 # (hip, knee, ankle, foot, contact column of ankle, contact column of foot), per leg
 LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
@@ -88,26 +99,44 @@ def spans(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray
     return out
 
 
+def _smoothstep(u: float) -> float:
+    u = min(max(u, 0.0), 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 def lock_targets(p: np.ndarray, contact: np.ndarray, given: np.ndarray, hip: np.ndarray, reach: np.ndarray
                  ) -> tuple[np.ndarray, np.ndarray]:
     """(weight [N], XZ displacement [N, 2]) for one joint's track p [N, 3] and its contact
-    channel [N] (steps 1-4 before the ankle/foot coupling); ``hip`` [N, 3] and ``reach``
+    channel [N] (steps 1-3, before the ankle/foot coupling); ``hip`` [N, 3] and ``reach``
     [N] for the reach rule of step 2."""
     n = len(p)
     w = np.zeros(n)
-    pin = np.zeros((n, 2))
-    dist = np.full(n, np.inf)  # distance (frames) to the span that set w
+    disp = np.zeros((n, 2))
+    anchor = np.asarray(given, dtype=bool).copy()  # given frames: displacement 0, weight 0
     for lo, hi, target in spans(p, contact, given, hip, reach):
-        for t in range(max(0, lo - BLEND), min(n, hi + BLEND)):
-            d = 0 if lo <= t < hi else (lo - t if t < lo else t - hi + 1)
-            if d < dist[t]:
-                dist[t] = d
-                w[t] = 1.0 - d / (BLEND + 1)
-                pin[t] = target[min(max(t - lo, 0), hi - lo - 1)]
-    w[given] = 0.0
-    disp = w[:, None] * (pin - p[:, [0, 2]])
-    disp[w == 0] = 0.0
-    return w, disp
+        inside = ~anchor[lo:hi]
+        disp[lo:hi][inside] = (target - p[lo:hi][:, [0, 2]])[inside]
+        w[lo:hi][inside] = 1.0
+        anchor[lo:hi] = True
+    if not w.any():
+        return w, disp
+    idx = np.nonzero(anchor)[0]
+    out_w, out_d = w.copy(), disp.copy()
+    for t in np.nonzero(~anchor)[0]:
+        j = int(np.searchsorted(idx, t))
+        a = int(idx[j - 1]) if j > 0 else None  # the anchors before and after t
+        b = int(idx[j]) if j < len(idx) else None
+        if a is not None and b is not None and b - a <= 2 * BRIDGE:  # bridged
+            s = _smoothstep((t - a) / (b - a))
+            ka, kb = 1.0 - s, s
+        else:  # faded out from the nearer (at most one is within BRIDGE frames)
+            ka = 0.0 if a is None else 1.0 - _smoothstep((t - a) / (BRIDGE + 1))
+            kb = 0.0 if b is None else 1.0 - _smoothstep((b - t) / (BRIDGE + 1))
+        for k, src in ((ka, a), (kb, b)):
+            if k > 0.0:
+                out_w[t] += k * w[src]
+                out_d[t] += k * disp[src]
+    return out_w, out_d
 
 
 def two_bone_ik(hip: np.ndarray, knee: np.ndarray, target: np.ndarray, l1: float, l2: float

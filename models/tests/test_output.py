@@ -174,7 +174,7 @@ def test_two_bone_ik_keeps_the_lengths_and_reaches_the_target():
 
 
 def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
-    n = 20
+    n = 30
     pose = _pose()
     lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
     joints = np.repeat(pose[None], n, axis=0)
@@ -196,7 +196,9 @@ def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
     assert np.abs(before - pinned).max() > 0.04  # it did slide before
     np.testing.assert_allclose(bone_lengths(out)[:, 1:], lens[:, 1:], atol=1e-9)  # still rigid
     np.testing.assert_array_equal(out[:, 11], joints[:, 11])  # the right foot had no contact
-    np.testing.assert_array_equal(out[0], joints[0])  # beyond the blend: untouched
+    # the lock fades out over BRIDGE frames after the span's last frame (13): untouched after
+    np.testing.assert_array_equal(out[13 + footlock.BRIDGE + 1:], joints[13 + footlock.BRIDGE + 1:])
+    assert footlock.BRIDGE + 14 < n
 
 
 def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
@@ -232,10 +234,48 @@ def test_a_span_with_several_given_frames_runs_from_one_to_the_next():
     given = np.zeros(n, bool)
     given[[3, 8]] = True
     w, d = footlock.lock_targets(p, contact, given, np.tile([0.5, 0.9, 0.0], (n, 1)), np.ones(n))
-    assert w[2] == w[4] == w[9] == 1.0 and w[3] == w[8] == 0.0 and w[11] == 0.5
+    assert w[2] == w[4] == w[9] == 1.0 and w[3] == w[8] == 0.0
     # held at frame 3's x (0.3) before it, linear to frame 8's (0.8), held after it
-    for t, pin in ((2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8), (11, 0.8)):
-        assert p[t, 0] + d[t, 0] / w[t] == pytest.approx(pin, abs=1e-12), t
+    for t, pin in ((2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8)):
+        assert p[t, 0] + d[t, 0] == pytest.approx(pin, abs=1e-12), t
+    # after the span the last frame's displacement fades out along a smoothstep
+    for t in (10, 11):
+        u = (t - 9) / (footlock.BRIDGE + 1)
+        k = 1 - u * u * (3 - 2 * u)
+        assert w[t] == pytest.approx(k) and d[t, 0] == pytest.approx(k * (0.8 - 0.9)), t
+
+
+def test_the_lock_bridges_a_swing_and_fades_out_beyond_the_last_step():
+    """Two planted spans with a swing of 5 frames between them: the displacement goes from
+    the first span's last value to the second's first along a smoothstep (no snap back to
+    the model's track and out again); a gap longer than 2 BRIDGE fades out and in."""
+    n = 60
+    p = np.zeros((n, 3))
+    p[:, 0] = 0.02 * np.arange(n)  # the model's foot slides 2 cm per frame throughout
+    contact = np.zeros(n)
+    contact[5:15] = 1.0
+    contact[20:30] = 1.0
+    contact[50:55] = 1.0
+    given = np.zeros(n, bool)
+    w, d = footlock.lock_targets(p, contact, given, np.tile([0.5, 0.9, 0.0], (n, 1)), np.full(n, 10.0))
+    first, second = d[14, 0], d[20, 0]
+    assert first < 0 < second  # pinned at each span's mean: behind, then ahead
+    for t in range(15, 20):
+        u = (t - 14) / 6
+        s = u * u * (3 - 2 * u)
+        assert d[t, 0] == pytest.approx((1 - s) * first + s * second), t
+        assert w[t] == pytest.approx(1.0), t
+    # 30..49: 21 frames between anchors 29 and 50, more than 2 BRIDGE: faded, 0 in between
+    assert 30 + footlock.BRIDGE < 50 - footlock.BRIDGE
+    assert np.all(w[30 + footlock.BRIDGE:50 - footlock.BRIDGE] == 0.0)
+    assert np.all(d[30 + footlock.BRIDGE:50 - footlock.BRIDGE] == 0.0)
+    assert 0 < w[30] < 1 and 0 < w[49] < 1 and np.all(np.diff(w[29:39]) <= 0)
+    # before the first span: faded in; a given frame inside a bridged gap holds it at 0
+    assert 0 < w[0] < w[4] < 1
+    given[17] = True
+    w, d = footlock.lock_targets(p, contact, given, np.tile([0.5, 0.9, 0.0], (n, 1)), np.full(n, 10.0))
+    assert w[17] == 0.0 and d[17, 0] == 0.0
+    assert abs(d[16, 0]) < abs(first) and abs(d[18, 0]) < abs(second)
 
 
 def test_output_meets_keyframes_and_is_rigid():

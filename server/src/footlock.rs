@@ -17,9 +17,12 @@
 //! new span from k + 2 [`BLEND`] (a span out of reach at its first frame is halved):
 //! where keyframes carry the body away over a planted
 //! foot, the foot lets go instead of dragging the leg out straight behind it. The
-//! pin's weight is 1 inside a span
-//! and falls linearly to 0 over [`BLEND`] frames on either side, and is 0 at every
-//! given frame. An ankle that is not pinned follows its pinned ball of the foot and
+//! joint's XZ displacement is `pin - p` inside a span and 0 at every given frame;
+//! between two such anchors at most 2 [`BRIDGE`] frames apart (a step's swing) it goes
+//! from one to the other along a smoothstep, and otherwise fades out from the nearer
+//! along one over [`BRIDGE`] frames, the weight (1 in a span, 0 at a given frame)
+//! alike: a lock that let go over 3 frames, linearly, snapped the foot back onto the
+//! model's track after every step. An ankle that is not pinned follows its pinned ball of the foot and
 //! the other way round, so the foot moves as one. Two-bone IK then puts the ankle on
 //! its target with the hip fixed and thigh and shin lengths kept, the knee in the
 //! plane of hip, target and the old knee; the foot bone points at its target with its
@@ -31,8 +34,11 @@ use crate::decode::{runs, Joints};
 use crate::motion::CONTACT_JOINTS;
 use crate::skeleton::{add, dot, norm, scale, sub, Lengths};
 
-/// Frames over which a lock blends in before a span and out after it.
+/// A span cut by the reach rule goes on 2 BLEND frames after the cut.
 pub const BLEND: usize = 3;
+/// Frames over which a lock's displacement fades out beyond a span; two anchors (span
+/// frames or given frames) at most 2 BRIDGE frames apart are bridged instead.
+pub const BRIDGE: usize = 8;
 /// A contact channel above this is contact.
 pub const CONTACT_ON: f64 = 0.5;
 /// An ankle target is kept within this share of thigh + shin.
@@ -105,9 +111,14 @@ pub fn spans(
     out
 }
 
+fn smoothstep(u: f64) -> f64 {
+    let u = u.clamp(0.0, 1.0);
+    u * u * (3.0 - 2.0 * u)
+}
+
 /// `(weight, XZ displacement)` per frame for one joint's track `p` and its contact
-/// channel: the pins before the ankle/foot coupling; `hip` and `reach` for the reach
-/// rule of `spans`.
+/// channel (`pmg.footlock.lock_targets`): the pins before the ankle/foot coupling,
+/// bridged or faded between anchors; `hip` and `reach` for the reach rule of `spans`.
 pub fn lock_targets(
     p: &[[f64; 3]],
     contact: &[f64],
@@ -117,37 +128,51 @@ pub fn lock_targets(
 ) -> (Vec<f64>, Vec<[f64; 2]>) {
     let n = p.len();
     let mut w = vec![0.0f64; n];
-    let mut pin = vec![[0.0f64; 2]; n];
-    let mut dist = vec![usize::MAX; n]; // distance (frames) to the span that set w
+    let mut disp = vec![[0.0f64; 2]; n];
+    let mut anchor = given.to_vec(); // given frames: displacement 0, weight 0
     for (lo, hi, targets) in spans(p, contact, given, hip, reach) {
-        for t in lo.saturating_sub(BLEND)..(hi + BLEND).min(n) {
-            let d = if t < lo {
-                lo - t
-            } else if t < hi {
-                0
-            } else {
-                t - hi + 1
-            };
-            if d < dist[t] {
-                dist[t] = d;
-                w[t] = 1.0 - d as f64 / (BLEND + 1) as f64;
-                pin[t] = targets[t.clamp(lo, hi - 1) - lo];
+        for t in lo..hi {
+            if !anchor[t] {
+                disp[t] = [targets[t - lo][0] - p[t][0], targets[t - lo][1] - p[t][2]];
+                w[t] = 1.0;
+            }
+            anchor[t] = true;
+        }
+    }
+    if w.iter().all(|&x| x == 0.0) {
+        return (w, disp);
+    }
+    let idx: Vec<usize> = (0..n).filter(|&t| anchor[t]).collect();
+    let (mut out_w, mut out_d) = (w.clone(), disp.clone());
+    for t in (0..n).filter(|&t| !anchor[t]) {
+        // the anchors before and after t
+        let j = idx.partition_point(|&a| a < t);
+        let a = j.checked_sub(1).map(|i| idx[i]);
+        let b = idx.get(j).copied();
+        let (ka, kb) = match (a, b) {
+            (Some(a), Some(b)) if b - a <= 2 * BRIDGE => {
+                let s = smoothstep((t - a) as f64 / (b - a) as f64);
+                (1.0 - s, s)
+            }
+            // faded out from the nearer (at most one is within BRIDGE frames)
+            _ => (
+                a.map_or(0.0, |a| {
+                    1.0 - smoothstep((t - a) as f64 / (BRIDGE + 1) as f64)
+                }),
+                b.map_or(0.0, |b| {
+                    1.0 - smoothstep((b - t) as f64 / (BRIDGE + 1) as f64)
+                }),
+            ),
+        };
+        for (k, src) in [(ka, a), (kb, b)] {
+            if let (true, Some(s)) = (k > 0.0, src) {
+                out_w[t] += k * w[s];
+                out_d[t][0] += k * disp[s][0];
+                out_d[t][1] += k * disp[s][1];
             }
         }
     }
-    let disp = (0..n)
-        .map(|t| {
-            if given[t] {
-                w[t] = 0.0;
-            }
-            if w[t] == 0.0 {
-                [0.0, 0.0]
-            } else {
-                [w[t] * (pin[t][0] - p[t][0]), w[t] * (pin[t][1] - p[t][2])]
-            }
-        })
-        .collect();
-    (w, disp)
+    (out_w, out_d)
 }
 
 /// `(knee, ankle)` with `|knee - hip| = l1`, `|ankle - knee| = l2`, the ankle at
@@ -297,24 +322,43 @@ mod tests {
     }
 
     #[test]
-    fn spans_pin_blend_and_skip_given_frames() {
-        let n = 12;
+    fn spans_pin_bridge_and_skip_given_frames() {
+        let n = 40;
         let p: Vec<[f64; 3]> = (0..n).map(|t| [0.1 * t as f64, 0.05, 0.0]).collect();
         let mut contact = vec![0.0; n];
         contact[4..7].fill(1.0);
         let mut given = vec![false; n];
         let hip = vec![[0.5, 0.9, 0.0]; n];
-        let reach = vec![1.0; n];
+        let reach = vec![10.0; n];
         let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
         assert_eq!(&w[4..7], &[1.0, 1.0, 1.0]);
-        assert_eq!(w[3], 0.75);
-        assert_eq!(w[7], 0.75);
-        assert_eq!(w[1], 0.25);
-        assert_eq!(w[0], 0.0);
-        assert_eq!(w[10], 0.0);
         // pinned at the span's mean x = 0.5
-        assert!((p[4][0] + d[4][0] - 0.5).abs() < 1e-12);
-        assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
+        for t in 4..7 {
+            assert!((p[t][0] + d[t][0] - 0.5).abs() < 1e-12, "{t}");
+        }
+        // beyond the span the nearest span frame's displacement fades along a smoothstep
+        let fade = |k: usize| {
+            let u = k as f64 / (BRIDGE + 1) as f64;
+            1.0 - u * u * (3.0 - 2.0 * u)
+        };
+        for t in 7..6 + BRIDGE + 1 {
+            assert!((w[t] - fade(t - 6)).abs() < 1e-12, "{t}");
+            assert!((d[t][0] - fade(t - 6) * d[6][0]).abs() < 1e-12, "{t}");
+        }
+        assert!((w[0] - fade(4)).abs() < 1e-12);
+        assert!(w[6 + BRIDGE + 1..].iter().all(|&x| x == 0.0));
+        // a second span 5 frames later: the gap is bridged from one to the other
+        contact[12..15].fill(1.0);
+        let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
+        for t in 7..12 {
+            let u = (t - 6) as f64 / 6.0;
+            let s = u * u * (3.0 - 2.0 * u);
+            assert!((w[t] - 1.0).abs() < 1e-12, "{t}");
+            assert!(
+                (d[t][0] - ((1.0 - s) * d[6][0] + s * d[12][0])).abs() < 1e-12,
+                "{t}"
+            );
+        }
         // a given frame inside the span: the pin is there, and it does not move
         given[5] = true;
         let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
@@ -324,14 +368,14 @@ mod tests {
         assert!((p[6][0] + d[6][0] - 0.5).abs() < 1e-12);
         // two given frames in one span: held before the first and after the last,
         // linear between them (x = 0.3 at frame 3, 0.8 at frame 8)
+        contact = vec![0.0; n];
         contact[2..10].fill(1.0);
         given[5] = false;
         given[3] = true;
         given[8] = true;
-        let (w, d) = lock_targets(&p, &contact, &given, &hip, &reach);
-        for (t, pin) in [(2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8), (11, 0.8)] {
-            // d = w (pin - p)
-            assert!((p[t][0] + d[t][0] / w[t] - pin).abs() < 1e-12, "{t}");
+        let (_, d) = lock_targets(&p, &contact, &given, &hip, &reach);
+        for (t, pin) in [(2, 0.3), (4, 0.4), (6, 0.6), (7, 0.7), (9, 0.8)] {
+            assert!((p[t][0] + d[t][0] - pin).abs() < 1e-12, "{t}");
         }
     }
 
