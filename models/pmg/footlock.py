@@ -34,9 +34,21 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    cached, the output stages rerun) the all-joint acceleration was 5.55 / 6.06 m/s^2
    at 0 / 2 given frames against 4.16 / 4.77 with this (real 3.96), and the FID 0.097 /
    0.071 against 0.091 / 0.062;
-4. an ankle that is not pinned follows its pinned ball of the foot and the other way
-   round, so that the foot moves as one: ``ankle target = ankle + d_ankle + (1 -
-   w_ankle) d_foot`` and likewise;
+4. the ball of the foot is locked first (steps 1-3 on its own track, ``d_foot``); the
+   ankle's steps 1-3 then run on the track the ball's lock carries it to (ankle +
+   ``d_foot``), so that its pins are where the ball's lock puts the heel, and its
+   displacement ``d_ankle`` is on top: ``ankle target = ankle + d_foot + d_ankle``, ``foot
+   target = foot + d_foot + (1 - w_foot) d_ankle`` (a ball that is not pinned follows its
+   pinned ankle). Why: locked each on its own track, the two pins of one foot were often
+   25 to 30 cm apart (the model's foot slides on during the stance, and the ankle's span
+   comes before the ball's), a foot bone of 14 cm cannot span that, and the re-aimed foot
+   bone flicked the toes up: the ball's 95th height percentile on the Bandai test takes
+   (cached samples, K = 3) was 14.8 cm with the bridged lock of step 3 against 10.3 in
+   the real takes and 10.4 without a lock; 11.2 with this. The FID at 2 given frames
+   (pmg-quality's first replication, cached) went from 0.061 to 0.049 and the CMU
+   windows' slide at K = 1 from 0.131 to 0.124 m/s; the Bandai slide rose from 0.165 to
+   0.191 (real 0.214) and the all-joint acceleration from 5.40 to 5.79 m/s^2 (real
+   4.25, 7.03 with the 3-frame lock);
 5. two-bone IK puts the ankle on its target with the hip fixed, thigh and shin lengths
    kept and the knee in the plane of hip, target and the old knee (the knee keeps
    pointing where it pointed); the foot bone then points at its target with its length
@@ -181,12 +193,14 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
     lengths = np.asarray(lengths, dtype=np.float64)
     for hip, knee, ankle, foot, ca, cf in LEGS:
         leg = lengths[:, knee] + lengths[:, ankle]
-        wa, da = lock_targets(out[:, ankle], contact[:, ca], given, out[:, hip], leg)
         wf, df = lock_targets(out[:, foot], contact[:, cf], given, out[:, hip], leg + lengths[:, foot])
+        carried = out[:, ankle].copy()  # the ankle where the ball's lock carries it (step 4)
+        carried[:, [0, 2]] += df
+        wa, da = lock_targets(carried, contact[:, ca], given, out[:, hip], leg)
         for t in np.nonzero((wa > 0) | (wf > 0))[0]:
             ta = out[t, ankle].copy()
             tf = out[t, foot].copy()
-            ta[[0, 2]] += da[t] + (1.0 - wa[t]) * df[t]
+            ta[[0, 2]] += df[t] + da[t]
             tf[[0, 2]] += df[t] + (1.0 - wf[t]) * da[t]
             k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
             f = tf - a

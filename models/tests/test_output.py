@@ -420,11 +420,14 @@ def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():
         assert d.max() <= reach.max() * (1 - 1e-7)
         # the ankle never ends up far behind the hip (the span's pin is let go)
         assert (out[:, hip, 2] - out[:, ankle, 2]).max() < 0.8 * reach.max()
-        # what is left of the span still pins the ankle: it does not slide inside a part
-        parts = footlock.spans(p[:, ankle], np.ones(n), np.zeros(n, bool), p[:, hip], reach)
+        # what is left of the span still holds the ball of the foot (the ankle follows it):
+        # within 3 cm of its pin in each part (the leg reaches as far as it can at the ends)
+        parts = footlock.spans(p[:, foot], np.ones(n), np.zeros(n, bool), p[:, hip], reach + lengths[:, foot])
         assert len(parts) > 1
         for lo, hi, pin in parts:
-            np.testing.assert_allclose(out[lo:hi, ankle][:, [0, 2]], np.broadcast_to(pin, (hi - lo, 2)), atol=1e-6)
+            assert np.abs(out[lo:hi, foot][:, [0, 2]] - pin).max() < 0.03
+        moved = np.abs(p[:, foot][:, [0, 2]] - p[0, foot, [0, 2]]).max()
+        assert moved > 1.5  # while the unlocked foot glides 2 m
 
 
 def test_smoothing_removes_frame_rate_jitter_keeps_a_steady_motion_and_the_keyframes():

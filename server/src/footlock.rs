@@ -15,18 +15,21 @@
 //! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
 //! foot bone for the ball of the foot) ends the span before k, and the rest becomes a
 //! new span from k + 2 [`BLEND`] (a span out of reach at its first frame is halved):
-//! where keyframes carry the body away over a planted
-//! foot, the foot lets go instead of dragging the leg out straight behind it. The
-//! joint's XZ displacement is `pin - p` inside a span and 0 at every given frame;
-//! between two such anchors at most 2 [`BRIDGE`] frames apart (a step's swing) it goes
-//! from one to the other along a smoothstep, and otherwise fades out from the nearer
-//! along one over [`BRIDGE`] frames, the weight (1 in a span, 0 at a given frame)
-//! alike: a lock that let go over 3 frames, linearly, snapped the foot back onto the
-//! model's track after every step. An ankle that is not pinned follows its pinned ball of the foot and
-//! the other way round, so the foot moves as one. Two-bone IK then puts the ankle on
-//! its target with the hip fixed and thigh and shin lengths kept, the knee in the
-//! plane of hip, target and the old knee; the foot bone points at its target with its
-//! length kept. Heights are left as they are, bones stay rigid, and frames where
+//! where keyframes carry the body away over a planted foot, the foot lets go instead of
+//! dragging the leg out straight behind it. The joint's XZ displacement is `pin - p`
+//! inside a span and 0 at every given frame; between two such anchors at most 2
+//! [`BRIDGE`] frames apart (a step's swing) it goes from one to the other along a
+//! smoothstep, and otherwise fades out from the nearer along one over [`BRIDGE`]
+//! frames, the weight (1 in a span, 0 at a given frame) alike: a lock that let go over
+//! 3 frames, linearly, snapped the foot back onto the model's track after every step.
+//! The ball of the foot is locked first; the ankle's spans and pins then come from the
+//! track the ball's lock carries it to, and its displacement is added on top (a ball
+//! that is not pinned follows its pinned ankle): locked each on its own track, the two
+//! pins of one foot were often 25 to 30 cm apart and the re-aimed foot bone flicked the
+//! toes up. Two-bone IK then puts the ankle on its target with
+//! the hip fixed and thigh and shin lengths kept, the knee in the plane of hip, target
+//! and the old knee; the foot bone points at its target with its length kept. Heights
+//! are left as they are, bones stay rigid, and frames where
 //! neither joint of a foot is pinned are not touched. The request field `foot_lock`
 //! (default true) turns this stage off.
 
@@ -255,8 +258,14 @@ pub fn lock_feet(
         let hips = track(hip, &out);
         let leg: Vec<f64> = lengths.iter().map(|l| l[knee] + l[ankle]).collect();
         let leg_foot: Vec<f64> = lengths.iter().zip(&leg).map(|(l, r)| r + l[foot]).collect();
-        let (wa, da) = lock_targets(&track(ankle, &out), &channel(ca), given, &hips, &leg);
         let (wf, df) = lock_targets(&track(foot, &out), &channel(cf), given, &hips, &leg_foot);
+        // the ankle where the ball's lock carries it: its pins sit where that puts the heel
+        let carried: Vec<[f64; 3]> = out
+            .iter()
+            .zip(&df)
+            .map(|(p, d)| [p[ankle][0] + d[0], p[ankle][1], p[ankle][2] + d[1]])
+            .collect();
+        let (wa, da) = lock_targets(&carried, &channel(ca), given, &hips, &leg);
         for (t, p) in out.iter_mut().enumerate() {
             if wa[t] <= 0.0 && wf[t] <= 0.0 {
                 continue;
@@ -264,7 +273,7 @@ pub fn lock_feet(
             let mut ta = p[ankle];
             let mut tf = p[foot];
             for (i, c) in [(0usize, 0usize), (1, 2)] {
-                ta[c] += da[t][i] + (1.0 - wa[t]) * df[t][i];
+                ta[c] += df[t][i] + da[t][i];
                 tf[c] += df[t][i] + (1.0 - wf[t]) * da[t][i];
             }
             let l = &lengths[t];
