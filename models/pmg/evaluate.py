@@ -90,6 +90,7 @@ __all__ = [
     "bone_variation",
     "lowest_foot_height",
     "mean_lowest_foot",
+    "foot_lift",
     "path_length",
     "motion_quality",
     "walk_prompts",
@@ -389,6 +390,15 @@ def mean_lowest_foot(motions) -> float:
     return float(np.mean([lowest_foot_height(m) for m in _motion_list(motions)]))
 
 
+def foot_lift(motions, feet: Sequence[int] = FOOT_JOINTS, q: float = 95.0) -> float:
+    """The ``q``-th percentile (m) of the heights of the balls of the feet over every frame of
+    the motions, pooled: how high the feet swing. A foot bone that an output stage re-aims
+    badly flicks the toes up and shows here (14.8 cm against the real takes' 10.3 on the
+    Bandai test takes, before the foot lock put the ankle on the ball's track)."""
+    return float(np.percentile(np.concatenate([_joints(m)[:, list(feet), 1].reshape(-1)
+                                               for m in _motion_list(motions)]), q))
+
+
 def path_length(joints) -> float:
     """Length (m) of the root's horizontal (XZ) path: the sum of its per-frame steps."""
     r = _joints(joints)[:, 0, [0, 2]]
@@ -398,7 +408,8 @@ def path_length(joints) -> float:
 def motion_quality(motions, fps: float = FPS) -> dict:
     """The quality figures of a set of motions, JSON-ready (None where undefined): root and
     all-joint acceleration (m/s^2), planted-foot slide speed (m/s) and share over
-    :data:`SLIDE_SPEED`, bone-length variation (percent), lowest foot height (m)."""
+    :data:`SLIDE_SPEED`, bone-length variation (percent), lowest foot height (m), foot lift
+    (m, :func:`foot_lift`)."""
     ms = _motion_list(motions)
     sl = planted_foot_slide(ms, fps)
     return {"motions": len(ms),
@@ -407,7 +418,8 @@ def motion_quality(motions, fps: float = FPS) -> dict:
             "slide_speed_mps": _r(sl["speed"]), "slide_share": _r(sl["share_fast"]),
             "planted_pairs": sl["planted_pairs"],
             "bone_variation_pct": _r(100.0 * bone_variation(ms)),
-            "lowest_foot_m": _r(mean_lowest_foot(ms))}
+            "lowest_foot_m": _r(mean_lowest_foot(ms)),
+            "foot_lift_m": _r(foot_lift(ms))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -887,6 +899,8 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
                                   "and the motions, percent",
             "lowest_foot_m": f"minimum y of joints {', '.join(map(str, LOW_FOOT_JOINTS))} over the motion, "
                              "mean over motions",
+            "foot_lift_m": f"95th percentile of the y of joints {FOOT_JOINTS[0]}, {FOOT_JOINTS[1]} (the balls of "
+                           "the feet) over every frame of the motions, pooled",
         },
         "rows": quality_rows,
         "all_given": all_given,
@@ -1258,18 +1272,20 @@ def _render_quality(ev: dict) -> list[str]:
          "over the frames; the mean over bones and motions (0 for a rigid skeleton).",
          f"- **lowest foot** (m): the minimum y of joints {', '.join(map(str, st.get('low_foot_joints', LOW_FOOT_JOINTS)))} "
          "(ankles, feet) over the motion, the mean over motions: above 0 floats, below 0 sinks into the floor.",
+         "- **foot lift** (m): the 95th percentile of the heights of the balls of the feet (joints 10, 11) over "
+         "every frame, pooled: how high the feet swing (toes flicked up by a badly re-aimed foot bone show here).",
          "- **kf max** (m): the largest joint error at the given frames.",
          "",
          "Hold and lerp do not depend on K; with one given frame both hold the pose (a motion that does not move).",
          "",
          "| given | motion | MPJPE (cm) | root acc. | all-joint acc. | slide (m/s) | > " + f"{sv} m/s | planted | "
-         "bone var. (%) | lowest foot (m) | kf max (m) |",
-         "|---|---|---|---|---|---|---|---|---|---|---|"]
+         "bone var. (%) | lowest foot (m) | foot lift (m) | kf max (m) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(r, kf=True):
         return (f"{_f(r['root_accel_mps2'], 2)} | {_f(r['joint_accel_mps2'], 2)} | {_f(r['slide_speed_mps'], 3)} | "
                 f"{_f(r['slide_share'], 3)} | {r['planted_pairs']} | {_f(r['bone_variation_pct'], 3)} | "
-                f"{_f(r['lowest_foot_m'], 3)} | "
+                f"{_f(r['lowest_foot_m'], 3)} | {_f(r.get('foot_lift_m'), 3)} | "
                 + (f"{r['keyframe_error_max_m']:.1e}" if kf and r.get("keyframe_error_max_m") is not None else "-")
                 + " |")
 

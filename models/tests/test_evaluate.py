@@ -229,7 +229,7 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     q = ev["quality"]
     for g in (1, 2, 4, 8):
         r = q["rows"][f"given_{g}"]
-        for f in ("root_accel_mps2", "joint_accel_mps2", "bone_variation_pct", "lowest_foot_m"):
+        for f in ("root_accel_mps2", "joint_accel_mps2", "bone_variation_pct", "lowest_foot_m", "foot_lift_m"):
             assert r["pmg_k1"][f] == r["pmg_k3"][f] == r["lerp"][f]
         assert r["pmg_k1"]["keyframe_error_max_m"] == 0.0 and r["hold"]["keyframe_error_max_m"] == 0.0
         assert r["pmg_k1"]["mpjpe_m"] == ev["mpjpe_m"][f"given_{g}"]["pmg_k1"]
@@ -239,6 +239,7 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     assert q["real"]["root_accel_mps2"] == pytest.approx(E.root_acceleration(reals), abs=1e-4)
     assert q["real"]["bone_variation_pct"] == pytest.approx(100 * E.bone_variation(reals), abs=1e-4)
     assert q["real"]["lowest_foot_m"] == pytest.approx(E.mean_lowest_foot(reals), abs=1e-4)
+    assert q["real"]["foot_lift_m"] == pytest.approx(E.foot_lift(reals), abs=1e-4)
     # with one given frame lerp holds the pose: no acceleration
     assert q["rows"]["given_1"]["lerp"]["root_accel_mps2"] == 0.0
     # text-only travel: the stub walks 1 m/s along +Z, so 40 frames -> 2 m, path 2 m
@@ -326,7 +327,7 @@ def test_script_end_to_end_on_the_tiny_bundle(synth, tmp_path, capsys):
     assert "pmg-tiny-random" in page and ev["command"] in page and ev["date"] in page
     for h in ("## Done when (issue 9)", "## 5. Motion quality", "## 6. Text-only travel", "## 7. Picture",
               "](results-motion.png)", "| all | PMG K=1 |", "| - | **real takes** |",
-              f"| \"{E.WALK_PROMPT}\" |", "root acc.", "bone var. (%)", "lowest foot (m)"):
+              f"| \"{E.WALK_PROMPT}\" |", "root acc.", "bone var. (%)", "lowest foot (m)", "foot lift (m)"):
         assert h in page, h
     # the committed bundle is untouched
     assert "evaluation" not in json.loads((TINY / "manifest.json").read_text())

@@ -146,6 +146,22 @@ def test_lowest_foot_height():
     assert E.lowest_foot_height(hand) == pytest.approx(0.2)
 
 
+def test_foot_lift_is_a_percentile_of_the_balls_of_the_feet_pooled():
+    j = _rest(100)
+    j[:, 10, 1] = np.linspace(0.0, 0.99, 100)  # the left ball rises 1 cm per frame
+    j[:, 11, 1] = 0.0
+    j[:, 20, 1] = 5.0  # a hand up high is not a foot
+    pooled = np.concatenate([j[:, 10, 1], j[:, 11, 1]])
+    assert E.foot_lift(j) == pytest.approx(np.percentile(pooled, 95))
+    assert E.foot_lift(j, q=50.0) == pytest.approx(np.percentile(pooled, 50))
+    # pooled over motions: a second motion with both feet on the floor pulls it down
+    flat = j.copy()
+    flat[:, 10, 1] = 0.0
+    both = np.concatenate([pooled, np.zeros(200)])
+    assert E.foot_lift([j, flat]) == pytest.approx(np.percentile(both, 95))
+    assert E.motion_quality(j)["foot_lift_m"] == pytest.approx(round(np.percentile(pooled, 95), 4))
+
+
 def test_path_length_and_travel():
     j = _rest(5)
     corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]], dtype=np.float64)  # a 1 m square, back home
