@@ -74,6 +74,12 @@ class TrainConfig:
     # Rows sorted by length and run in this many pieces, each padded to its own longest
     # (Trainer.length_chunks); the same loss and gradient, less padding. 1: one piece.
     length_chunks: int = 1
+    # weight of pmg.losses.foot_contact_loss (planted-foot speed in the decoded channels,
+    # (m/s)^2) added to the x0 loss; 0: the x0 loss alone (the paper)
+    foot_loss: float = 0.0
+    # ... on the samples noised at t < foot_loss_max_t only (the x0 prediction of a noisier
+    # one blurs the steps); 1000: every sample
+    foot_loss_max_t: int = 1000
 
 
 @dataclass

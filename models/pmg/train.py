@@ -45,6 +45,7 @@ from torch.utils.data import DataLoader, Dataset, DistributedSampler
 
 from pmg.config import Config, load_config
 from pmg.diffusion import NUM_TRAIN_TIMESTEPS, q_sample, x0_loss
+from pmg.losses import foot_contact_loss
 from pmg.model import PMGModel, count_parameters, load_checkpoint  # noqa: F401 (re-exported)
 from pmg.partition import stages_torch
 from pmg.slots import build_cond, build_targets, cond_slots, gather_slots, scatter_slots
@@ -259,6 +260,8 @@ class Trainer:
         # normalization, for canonicalize_given
         self.mean = None if mean is None else torch.as_tensor(np.asarray(mean, np.float32), device=device)
         self.std = None if std is None else torch.as_tensor(np.asarray(std, np.float32), device=device)
+        if self.t.foot_loss > 0 and self.mean is None:
+            raise ValueError("train.foot_loss needs the data's mean and std (it de-normalizes the prediction)")
         self.device, self.rank, self.world = torch.device(device), rank, world
         self.model = model.to(self.device)
         self.ema = copy.deepcopy(model).eval().requires_grad_(False)
@@ -396,7 +399,7 @@ class Trainer:
         self.opt.zero_grad(set_to_none=True)
         chunks = self.length_chunks(inp)
         n_valid = inp["x_valid"].sum().clamp(min=1)
-        loss = torch.zeros(())
+        loss, foot = torch.zeros(()), torch.zeros(())
         for i, ch in enumerate(chunks):
             # one backward per chunk (DDP syncs gradients on the last only)
             sync = nullcontext() if i == len(chunks) - 1 or not hasattr(self.net, "no_sync") else self.net.no_sync()
@@ -406,9 +409,16 @@ class Trainer:
                         ch["x"], ch["x_pos"], ch["x_valid"], ch["t"], ch["cond"], ch["cond_pos"], ch["cond_kind"],
                         ch["text"], ch["text_valid"],
                     )
-                part = x0_loss(pred, ch["target"], ch["x_valid"]) * (ch["x_valid"].sum() / n_valid)
+                share = ch["x_valid"].sum() / n_valid
+                part = x0_loss(pred, ch["target"], ch["x_valid"]) * share
+                total = part
+                if self.t.foot_loss > 0:
+                    f = foot_contact_loss(pred, ch["target"], ch["x_pos"], ch["x_valid"], self.mean, self.std,
+                                          rows=ch["t"] < self.t.foot_loss_max_t) * share
+                    total = part + self.t.foot_loss * f
+                    foot = foot + f.detach().float()
                 self._tick("forward")
-                self.scaler.scale(part).backward()
+                self.scaler.scale(total).backward()
                 self._tick("backward")
             loss = loss + part.detach().float()
         if self.t.grad_clip > 0:
@@ -427,7 +437,7 @@ class Trainer:
         self.counters["pseudo_rows"] += inp["n_pseudo"]
         self.counters["pseudo_steps"] += int(inp["n_pseudo"] > 0)
         self.counters["no_given_rows"] += inp["n_no_given"]
-        return {"loss": float(loss.detach()), "pseudo": inp["n_pseudo"]}
+        return {"loss": float(loss.detach()), "foot": float(foot), "pseudo": inp["n_pseudo"]}
 
     # -- state ------------------------------------------------------------------------------
     def rng_state(self) -> dict:
@@ -603,6 +613,8 @@ def train(
     quiet: bool = False,
     argv: list[str] | None = None,
     state: str | Path | None = None,
+    foot_loss: float | None = None,
+    foot_loss_max_t: int | None = None,
 ) -> Path:
     """Train (or resume) a run; returns RUN_DIR/checkpoint.pt.
 
@@ -644,6 +656,14 @@ def train(
         cfg.train.steps = int(steps)
     if batch_size is not None:
         cfg.train.batch_size = int(batch_size)
+    if foot_loss is not None:
+        if foot_loss < 0:
+            raise SystemExit(f"--foot-loss must be >= 0, got {foot_loss}")
+        cfg.train.foot_loss = float(foot_loss)
+    if foot_loss_max_t is not None:
+        if not 1 <= foot_loss_max_t <= NUM_TRAIN_TIMESTEPS:
+            raise SystemExit(f"--foot-loss-max-t must lie in [1, {NUM_TRAIN_TIMESTEPS}], got {foot_loss_max_t}")
+        cfg.train.foot_loss_max_t = int(foot_loss_max_t)
     tc = cfg.train
     if tc.batch_size % world:
         raise SystemExit(f"train.batch_size {tc.batch_size} is not divisible by {world} processes")
@@ -764,7 +784,7 @@ def train(
     it = loader_at(epoch, batch_in_epoch)
     t0 = time.time()
     last_t, last_step = t0, trainer.step
-    acc_loss, acc_n, acc_pseudo = 0.0, 0, 0
+    acc_loss, acc_foot, acc_n, acc_pseudo = 0.0, 0.0, 0, 0
     try:
         while trainer.step < tc.steps:
             try:
@@ -776,21 +796,23 @@ def train(
             batch_in_epoch += 1
             r = trainer.train_step(batch)
             acc_loss, acc_n, acc_pseudo = acc_loss + r["loss"], acc_n + 1, acc_pseudo + r["pseudo"]
+            acc_foot += r["foot"]
             if bar is not None:
                 bar.update(1)
                 bar.set_postfix(loss=f"{r['loss']:.4f}")
             if trainer.step % tc.log_every == 0 or trainer.step == tc.steps:
-                mean_loss = acc_loss / acc_n
+                mean_loss, mean_foot = acc_loss / acc_n, acc_foot / acc_n
                 if world > 1:
-                    v = torch.tensor([mean_loss, float(acc_pseudo)], device=dev)
+                    v = torch.tensor([mean_loss, float(acc_pseudo), mean_foot], device=dev)
                     dist.all_reduce(v)
-                    mean_loss, acc_pseudo = float(v[0]) / world, int(v[1])
+                    mean_loss, acc_pseudo, mean_foot = float(v[0]) / world, int(v[1]), float(v[2]) / world
                 now = time.time()
                 if is0:
                     rec = {
                         "step": trainer.step,
                         "epoch": epoch,
                         "loss": mean_loss,
+                        **({"foot_loss": mean_foot} if tc.foot_loss > 0 else {}),
                         "lr": trainer.opt.param_groups[0]["lr"],
                         "pseudo": acc_pseudo,
                         **trainer.counters,
@@ -801,7 +823,7 @@ def train(
                     log_f.write(json.dumps(rec) + "\n")
                     log_f.flush()
                 last_t, last_step = now, trainer.step
-                acc_loss, acc_n, acc_pseudo = 0.0, 0, 0
+                acc_loss, acc_foot, acc_n, acc_pseudo = 0.0, 0.0, 0, 0
             if trainer.step % tc.ckpt_every == 0 and trainer.step < tc.steps:
                 save()
         save()
@@ -823,6 +845,9 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True, help="run directory: checkpoint.pt, config.json, log.jsonl")
     p.add_argument("--steps", type=int, help="total optimizer steps (overrides train.steps)")
     p.add_argument("--batch-size", type=int, help="global batch size (overrides train.batch_size)")
+    p.add_argument("--foot-loss-max-t", type=int, help="the foot-contact loss only below this noise step (overrides train.foot_loss_max_t)")
+    p.add_argument("--foot-loss", type=float,
+                   help="weight of the foot-contact loss (overrides train.foot_loss; pmg.losses), e.g. to fine-tune a resumed run with it")
     p.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda when available")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN_DIR/checkpoint.pt exactly (or --state, when RUN_DIR is missing or behind it)")
@@ -836,7 +861,7 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(a.config) if a.config else None
     train(
         cfg, a.data, a.out, steps=a.steps, device=a.device, resume=a.resume, batch_size=a.batch_size,
-        quiet=a.quiet, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]), state=a.state,
+        quiet=a.quiet, foot_loss=a.foot_loss, foot_loss_max_t=a.foot_loss_max_t, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]), state=a.state,
     )
 
 

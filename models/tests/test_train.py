@@ -181,3 +181,22 @@ def test_canonicalize_puts_the_first_given_frame_at_the_origin_facing_z():
     assert abs(float(g2[1, 0, 0]) * std[0] + mean[0]) < 1e-5  # frame 0 faces +Z
     np.testing.assert_allclose(np.linalg.norm(j1[:, 0] - j1[0, 0], axis=-1),
                                np.linalg.norm(j_before[:, 0] - j_before[0, 0], axis=-1), atol=1e-4)
+
+
+def test_foot_loss_is_trained_logged_and_set_on_a_resumed_run(data_dir, tmp_path):
+    run = tmp_path / "run"
+    base = ["--config", str(configs_dir() / "tiny.toml"), "--data", str(data_dir), "--out", str(run),
+            "--device", "cpu", "--quiet"]
+    main(base + ["--steps", "4"])
+    assert all("foot_loss" not in r for r in read_log(run))
+    # resumed with the loss on (the way the default model was fine-tuned)
+    main(["--data", str(data_dir), "--out", str(run), "--resume", "--steps", "8", "--foot-loss", "0.5",
+          "--foot-loss-max-t", "500", "--device", "cpu", "--quiet"])
+    log = read_log(run)
+    assert [r["step"] for r in log] == list(range(1, 9))
+    assert all(math.isfinite(r["foot_loss"]) and r["foot_loss"] >= 0 for r in log[4:])
+    assert any(r["foot_loss"] > 0 for r in log[4:])
+    ck = torch.load(run / "checkpoint.pt", weights_only=False)
+    assert ck["config"]["train"]["foot_loss"] == 0.5 and ck["config"]["train"]["foot_loss_max_t"] == 500
+    with pytest.raises(SystemExit, match="foot-loss must be"):
+        main(["--data", str(data_dir), "--out", str(run), "--resume", "--foot-loss", "-1", "--device", "cpu", "--quiet"])
