@@ -24,10 +24,8 @@ from __future__ import annotations
 
 import torch
 
+from .decode import ROOT_LIN_VEL, ROOT_ROT_VEL
 from .motion import FOOT_CONTACT_JOINTS, FPS, PMG_CONTACT, PMG_RIC
-
-ROOT_ROT_VEL = 4
-ROOT_LIN_VEL = slice(5, 7)
 
 
 def foot_displacement(x: torch.Tensor) -> torch.Tensor:

@@ -845,9 +845,10 @@ def main(argv: list[str] | None = None) -> None:
     p.add_argument("--out", required=True, help="run directory: checkpoint.pt, config.json, log.jsonl")
     p.add_argument("--steps", type=int, help="total optimizer steps (overrides train.steps)")
     p.add_argument("--batch-size", type=int, help="global batch size (overrides train.batch_size)")
-    p.add_argument("--foot-loss-max-t", type=int, help="the foot-contact loss only below this noise step (overrides train.foot_loss_max_t)")
-    p.add_argument("--foot-loss", type=float,
-                   help="weight of the foot-contact loss (overrides train.foot_loss; pmg.losses), e.g. to fine-tune a resumed run with it")
+    p.add_argument("--foot-loss", type=float, help="weight of the foot-contact loss (pmg.losses; overrides "
+                   "train.foot_loss), e.g. to fine-tune a resumed run with it")
+    p.add_argument("--foot-loss-max-t", type=int,
+                   help="the foot-contact loss only below this noise step (overrides train.foot_loss_max_t)")
     p.add_argument("--device", choices=["cpu", "cuda"], help="default: cuda when available")
     p.add_argument("--resume", action="store_true",
                    help="continue RUN_DIR/checkpoint.pt exactly (or --state, when RUN_DIR is missing or behind it)")
@@ -861,7 +862,8 @@ def main(argv: list[str] | None = None) -> None:
     cfg = load_config(a.config) if a.config else None
     train(
         cfg, a.data, a.out, steps=a.steps, device=a.device, resume=a.resume, batch_size=a.batch_size,
-        quiet=a.quiet, foot_loss=a.foot_loss, foot_loss_max_t=a.foot_loss_max_t, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]), state=a.state,
+        quiet=a.quiet, argv=["pmg-train"] + list(argv if argv is not None else sys.argv[1:]), state=a.state,
+        foot_loss=a.foot_loss, foot_loss_max_t=a.foot_loss_max_t,
     )
 
 
