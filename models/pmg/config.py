@@ -13,6 +13,7 @@ import tomllib
 from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
+from pmg.diffusion import NUM_TRAIN_TIMESTEPS
 from pmg.model import ModelConfig
 
 
@@ -126,6 +127,10 @@ class Config:
             raise ValueError(f"train.precision must be fp32, bf16 or fp16, got {t.precision!r}")
         if t.ema_every < 1 or t.pseudo_step_range < 1 or t.batch_size < 1:
             raise ValueError("train.ema_every, train.pseudo_step_range and train.batch_size must be >= 1")
+        if t.foot_loss < 0:
+            raise ValueError(f"train.foot_loss must be >= 0, got {t.foot_loss}")
+        if not 1 <= t.foot_loss_max_t <= NUM_TRAIN_TIMESTEPS:
+            raise ValueError(f"train.foot_loss_max_t must lie in [1, {NUM_TRAIN_TIMESTEPS}], got {t.foot_loss_max_t}")
         if self.model.d_model % self.model.heads:
             raise ValueError("model.d_model must be divisible by model.heads")
 

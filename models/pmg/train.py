@@ -657,13 +657,13 @@ def train(
     if batch_size is not None:
         cfg.train.batch_size = int(batch_size)
     if foot_loss is not None:
-        if foot_loss < 0:
-            raise SystemExit(f"--foot-loss must be >= 0, got {foot_loss}")
         cfg.train.foot_loss = float(foot_loss)
     if foot_loss_max_t is not None:
-        if not 1 <= foot_loss_max_t <= NUM_TRAIN_TIMESTEPS:
-            raise SystemExit(f"--foot-loss-max-t must lie in [1, {NUM_TRAIN_TIMESTEPS}], got {foot_loss_max_t}")
         cfg.train.foot_loss_max_t = int(foot_loss_max_t)
+    try:  # the overrides obey the config's own rules
+        cfg.validate()
+    except ValueError as e:
+        raise SystemExit(f"pmg-train: {e}") from None
     tc = cfg.train
     if tc.batch_size % world:
         raise SystemExit(f"train.batch_size {tc.batch_size} is not divisible by {world} processes")

@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from pmg import data as D
-from pmg.config import configs_dir, load_config
+from pmg.config import Config, configs_dir, load_config
 from pmg.model import load_checkpoint
 from pmg.motion import given_mask
 from pmg.train import TextFeatures, Trainer, main, train
@@ -198,5 +198,13 @@ def test_foot_loss_is_trained_logged_and_set_on_a_resumed_run(data_dir, tmp_path
     assert any(r["foot_loss"] > 0 for r in log[4:])
     ck = torch.load(run / "checkpoint.pt", weights_only=False)
     assert ck["config"]["train"]["foot_loss"] == 0.5 and ck["config"]["train"]["foot_loss_max_t"] == 500
-    with pytest.raises(SystemExit, match="foot-loss must be"):
+    with pytest.raises(SystemExit, match=r"train.foot_loss must be >= 0, got -1.0"):
         main(["--data", str(data_dir), "--out", str(run), "--resume", "--foot-loss", "-1", "--device", "cpu", "--quiet"])
+    with pytest.raises(SystemExit, match=r"train.foot_loss_max_t must lie in \[1, 1000\], got 0"):
+        main(["--data", str(data_dir), "--out", str(run), "--resume", "--foot-loss-max-t", "0", "--device", "cpu",
+              "--quiet"])
+    # the same rules hold for a config file
+    cfg = tiny_cfg().to_dict()
+    cfg["train"]["foot_loss"] = -0.5
+    with pytest.raises(ValueError, match="train.foot_loss must be >= 0"):
+        Config.from_dict(cfg)
