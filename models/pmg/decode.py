@@ -18,8 +18,9 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   (``travel_ratio``: the given frames' displacement projected on the model's integrated
   one, as a share of it, in [0, 1]) before the mismatch is spread; beyond the first
   (last) given frame the steps and the turn are scaled by the ratio of the first (last)
-  span with a generated frame inside. On motion it does not know, the model walks where
-  the keyframes stand (a punch, a sword fight), or another way than they go, and walks
+  span with a generated frame inside, lowered where the model's mean step there is longer
+  than that span's pace (``beyond_ratio``: its keyframe displacement per frame). On
+  motion it does not know, the model walks where the keyframes stand (a punch, a sword fight), or another way than they go, and walks
   on past the last keyframe. With the length ratio alone (``|k| / |m|``, at most 1) a
   span walked across or against the keyframes' way kept its steps; projected, the joint
   error on the CMU windows (the default model, cached samples of pmg-eval's seed-0
@@ -32,7 +33,10 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   the steps scaled beyond the ends, 41.6 with them scaled between given frames too (lerp
   41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4). On the Bandai test takes: 18.1
   to 16.2 cm at 2 given frames, 8.7 to 8.0 at 4. Scaling the turn beyond the ends too,
-  with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai;
+  with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai.
+  The pace limit came later: past the last keyframe the model walked at its training
+  walks' pace where the CMU takes walk slower or stop (a careful walk over uneven ground:
+  the keyframes 0.54 m/s, the model 0.79 beyond them, the take 0.47);
 - the XZ velocity and height channels jitter from frame to frame as the poses do, so
   both go through the poses' Gaussian (``pmg.smooth.gaussian``, sigma 1 frame, over the
   generated frames) before anything else uses them. Root acceleration on the CMU windows
@@ -206,6 +210,20 @@ def travel_ratio(keyframes: np.ndarray, model: np.ndarray) -> float:
     return float(np.clip((k @ m) / mm, 0.0, 1.0))
 
 
+def beyond_ratio(r: float, pace: float, v: np.ndarray) -> float:
+    """The scale of the turn and the steps before the first (after the last) given frame:
+    the nearest span's travel ratio ``r``, lowered to ``pace / s`` when that is smaller,
+    where ``pace`` is the span's keyframe displacement per frame and ``s`` the mean
+    length of the model's steps ``v`` [M, 2] there (m/frame). Past the keyframes the model
+    goes back to the pace its training walks had; the keyframes say how fast this motion
+    moves, so it goes on no faster than they do (its steps keep their shape). No steps,
+    or steps under 1 nanometre: ``r``."""
+    s = float(np.linalg.norm(v, axis=1).mean()) if len(v) else 0.0
+    if s < 1e-9:
+        return r
+    return min(r, pace / s)
+
+
 def _step(v: np.ndarray, phi: float) -> np.ndarray:
     """(vx, 0, vz) @ R_y(phi), XZ only."""
     c, s = math.cos(phi), math.sin(phi)
@@ -248,7 +266,7 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
             continue
         a0 = anchors[0]
         phi[a0], xz[a0] = raw[a0, 0], raw[a0, [1, 3]]
-        ratios = []  # the travel ratio of each span with a generated frame inside
+        ratios, paces = [], []  # each span with a generated frame inside: ratio, pace
         for a, b in zip(anchors[:-1], anchors[1:]):
             # yaw: integrate, then spread the mismatch (shortest way round) over a..b
             for t in range(a + 1, b + 1):
@@ -269,12 +287,17 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
                 xz[t] += err * ease((t - a) / span, paired)
             if span >= 2:
                 ratios.append(r)
-        # beyond the given frames the nearest span's ratio scales the travel and the turn
+                paces.append(float(np.linalg.norm(raw[b, [1, 3]] - raw[a, [1, 3]])) / span)
+        # beyond the given frames the nearest span's ratio scales the travel and the turn,
+        # lowered so that the model's mean step there is no longer than that span's pace
         r0, r1 = (ratios[0], ratios[-1]) if ratios else (1.0, 1.0)
+        last = anchors[-1]
+        if ratios:
+            r0 = beyond_ratio(r0, paces[0], v[lo:a0])
+            r1 = beyond_ratio(r1, paces[-1], v[last:hi - 1])
         for t in range(a0 - 1, lo - 1, -1):  # backwards from the first given frame
             phi[t] = phi[t + 1] - r0 * 2.0 * w[t]
             xz[t] = xz[t + 1] - r0 * _step(v[t], phi[t + 1])
-        last = anchors[-1]
         for t in range(last + 1, hi):  # forwards from the last given frame
             _forward(phi, xz, w, v, t, r1)
         # height: the model's channel, shifted to meet the given frames

@@ -76,10 +76,10 @@ GOLDEN_CASES = [
     {"name": "kf1_k1", "text": "a man turns around and waves his right hand", "frames": 32,
      "keyframes": [20], "stages": 1},
     {"name": "kf1_k3", "text": "a person walks forward", "frames": 32, "keyframes": [20], "stages": 3},
-    # the clip nearly stands between frames 30 and 34: the travel ratio scales the steps
-    # there and after 34 (pmg.decode.travel_ratio)
+    # the travel ratio scales the steps between frames 26 and 32 and after 32, where the
+    # span's pace lowers it (pmg.decode.travel_ratio, beyond_ratio)
     {"name": "kf3_k1", "text": "a woman runs in a circle then stops", "frames": 48,
-     "keyframes": [4, 30, 34], "stages": 1},
+     "keyframes": [4, 26, 32], "stages": 1},
     # two consecutive keyframes: their velocity carries into the generated frames
     # (pmg.decode.carry_velocity, anchor_poses)
     {"name": "kf3_k3", "text": "the person kicks with the left leg, then sits down", "frames": 48,

@@ -18,7 +18,9 @@
 //!   ([`travel_ratio`]: the given frames' displacement projected on the model's, as a
 //!   share of it, in [0, 1])
 //!   before the mismatch is spread, and beyond the first (last) given frame the steps
-//!   and the turn by the ratio of the first (last) span with a generated frame inside.
+//!   and the turn by the ratio of the first (last) span with a generated frame inside,
+//!   lowered where the model's mean step there is longer than that span's pace
+//!   ([`beyond_ratio`]: its keyframe displacement per frame).
 //!   On motion it does not know the model walks where the keyframes stand (the
 //!   figures are in `pmg.decode`'s docstring);
 //! - the XZ velocity and height channels jitter from frame to frame as the poses do:
@@ -183,6 +185,23 @@ pub fn travel_ratio(keyed: [f64; 2], model: [f64; 2]) -> f64 {
     ((keyed[0] * model[0] + keyed[1] * model[1]) / mm).clamp(0.0, 1.0)
 }
 
+/// The scale of the turn and the steps before the first (after the last) given frame
+/// (`pmg.decode.beyond_ratio`): the nearest span's travel ratio `r`, lowered to
+/// `pace / s` when that is smaller, where `pace` is the span's keyframe displacement per
+/// frame and `s` the mean length of the model's steps `v` there. Past the keyframes the
+/// model goes back to its training walks' pace; the keyframes say how fast this motion
+/// moves. No steps, or steps under 1 nanometre: `r`.
+pub fn beyond_ratio(r: f64, pace: f64, v: &[[f64; 2]]) -> f64 {
+    if v.is_empty() {
+        return r;
+    }
+    let s = v.iter().map(|d| d[0].hypot(d[1])).sum::<f64>() / v.len() as f64;
+    if s < 1e-9 {
+        return r;
+    }
+    r.min(pace / s)
+}
+
 /// The share `f(u)` of a span's XZ mismatch added at `u = (t - a) / (b - a)`: linear,
 /// except that it leaves a given frame that ends a consecutive given pair (`paired.0`)
 /// and arrives at one that starts one (`paired.1`) with zero slope, so the motion keeps
@@ -343,8 +362,9 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
         };
         phi[a0] = at(raw, a0, 0);
         xz[a0] = [at(raw, a0, 1), at(raw, a0, 3)];
-        // the travel ratio of each span with a generated frame inside
+        // each span with a generated frame inside: its travel ratio and its pace
         let mut ratios = Vec::new();
+        let mut paces = Vec::new();
         for pair in anchors.windows(2) {
             let (a, b) = (pair[0], pair[1]);
             let span = (b - a) as f64;
@@ -380,13 +400,18 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
             }
             if b - a >= 2 {
                 ratios.push(r);
+                paces.push(keyed[0].hypot(keyed[1]) / span);
             }
         }
-        // beyond the given frames the nearest span's ratio scales the travel and the turn
-        let (r0, r1) = (
-            ratios.first().copied().unwrap_or(1.0),
-            ratios.last().copied().unwrap_or(1.0),
-        );
+        // beyond the given frames the nearest span's ratio scales the travel and the turn,
+        // lowered so that the model's mean step there is no longer than that span's pace
+        let (r0, r1) = match (ratios.first(), ratios.last()) {
+            (Some(&r0), Some(&r1)) => (
+                beyond_ratio(r0, paces[0], &v[lo..a0]),
+                beyond_ratio(r1, paces[paces.len() - 1], &v[last..hi - 1]),
+            ),
+            _ => (1.0, 1.0),
+        };
         for t in (lo..a0).rev() {
             // backwards from the first given frame
             phi[t] = phi[t + 1] - r0 * 2.0 * w[t];
@@ -612,6 +637,44 @@ mod tests {
             assert!(
                 r.phi[t].abs() < 1e-9 && r.root[t][0].abs() < 1e-9 && r.root[t][2].abs() < 1e-9
             );
+        }
+    }
+
+    #[test]
+    fn beyond_the_keyframes_the_model_goes_no_faster_than_they_do() {
+        assert!((beyond_ratio(1.0, 0.02, &[[0.0, 0.1]; 5]) - 0.2).abs() < 1e-12);
+        assert_eq!(beyond_ratio(0.5, 0.2, &[[0.0, 0.1]; 5]), 0.5); // never above r
+        assert_eq!(beyond_ratio(0.7, 0.0, &[[0.0; 2]; 5]), 0.7); // no steps to slow
+        assert_eq!(beyond_ratio(0.7, 0.0, &[]), 0.7);
+        // the keyframes walk 2 cm per frame, the model as fast between them, then 10 cm
+        // per frame from 5 frames past the last; before the first it walks 1 cm
+        let n = 60;
+        let mut raw = frames(n);
+        for t in 0..n {
+            let vz = if t < 10 { 0.01 } else if t < 36 { 0.02 } else { 0.1 };
+            set(&mut raw, t, ROOT_LIN_VEL + 1, vz);
+        }
+        let mut given = vec![false; n];
+        given[10] = true;
+        given[30] = true;
+        set(&mut raw, 30, 3, 0.4);
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        let step = |t: usize| {
+            (r.root[t][0] - r.root[t - 1][0]).hypot(r.root[t][2] - r.root[t - 1][2])
+        };
+        // past the last it goes on at the keyframes' pace, its steps keeping their shape
+        let mean = (31..n).map(step).sum::<f64>() / (n - 31) as f64;
+        assert!((mean - 0.02).abs() < 1e-6, "{mean}");
+        assert!(step(n - 1) > 0.019);
+        // slower than them, it keeps its own steps
+        for t in 1..6 {
+            assert!((r.root[t][2] - r.root[t - 1][2] - 0.01).abs() < 1e-6, "{t}");
+        }
+        // keyframes that walk 10 cm per frame: past them the model walks on at 10 cm
+        set(&mut raw, 30, 3, 2.0);
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        for t in n - 9..n {
+            assert!((r.root[t][2] - r.root[t - 1][2] - 0.1).abs() < 1e-6, "{t}");
         }
     }
 
