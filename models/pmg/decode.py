@@ -36,7 +36,11 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai.
   The pace limit came later: past the last keyframe the model walked at its training
   walks' pace where the CMU takes walk slower or stop (a careful walk over uneven ground:
-  the keyframes 0.54 m/s, the model 0.79 beyond them, the take 0.47);
+  the keyframes 0.54 m/s, the model 0.79 beyond them, the take 0.47). pmg-eval on the
+  CMU windows, seeds 0 to 3 (K = 3): 36.3 / 42.2 / 41.1 / 38.2 cm at 2 given frames
+  before it, 36.1 / 40.5 / 39.7 / 37.8 with it (lerp 39.8 / 42.0 / 40.7 / 39.3); at 4,
+  22.98 to 22.72 on average (seed 2 21.2 to 21.6; lerp 25.54). The Bandai test takes
+  (15.4 / 8.3 at 2 / 4) and clip 012314 did not move by 0.05 cm;
 - the XZ velocity and height channels jitter from frame to frame as the poses do, so
   both go through the poses' Gaussian (``pmg.smooth.gaussian``, sigma 1 frame, over the
   generated frames) before anything else uses them. Root acceleration on the CMU windows
