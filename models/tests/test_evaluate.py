@@ -356,3 +356,43 @@ def test_script_rejects_bad_options(tmp_path):
         E.main(["--bundle", str(TINY), "--checkpoint", "x.pt"])
     with pytest.raises(SystemExit):
         E.main(["--bundle", str(TINY), "--stages", "0"])
+
+
+def _replay_eval():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "scripts" / "replay_eval.py"
+    spec = importlib.util.spec_from_file_location("replay_eval", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod
+
+
+def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tmp_path):
+    """scripts/replay_eval.py: a replay of the stored samples reproduces the recorded run's
+    figures; a variant of the output stages (no foot lock) changes the slide and keeps the
+    keyframes; a replay with other arguments is refused, naming the call."""
+    import pmg.footlock
+    import pmg.sampler
+
+    R = _replay_eval()
+    real = (pmg.sampler.sample_with, pmg.sampler.output, pmg.footlock.lock_feet)
+    store = tmp_path / "samples.pkl"
+    args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
+            "40", "--steps", "3", "--threads", "1", "--travel-seeds", "1", "--travel-frames", "40",
+            "--travel-prompts", "1", "--no-figure", "--quiet"]
+    R.main(["record", str(store), "--", *args, "--json", str(tmp_path / "rec.json")])
+    R.main(["replay", str(store), "--", *args, "--json", str(tmp_path / "rep.json")])
+    variant = tmp_path / "nolock.py"
+    variant.write_text("import pmg.footlock as L\nL.lock_feet = lambda p, contact, given, lengths: p\n")
+    R.main(["replay", str(store), "--variant", str(variant), "--", *args, "--json", str(tmp_path / "var.json")])
+    pmg.footlock.lock_feet = real[2]  # the variant's patch outlives its run
+    assert (pmg.sampler.sample_with, pmg.sampler.output) == real[:2]
+    rec, rep, var = (json.loads((tmp_path / f"{n}.json").read_text()) for n in ("rec", "rep", "var"))
+    for key in ("mpjpe_m", "mpjpe_root_relative_m", "foot_skating", "keyframe_error_m", "text_travel"):
+        assert rep[key] == rec[key], key
+    assert var["foot_skating"]["pmg_k3"] != rec["foot_skating"]["pmg_k3"]
+    assert var["keyframe_error_m"]["pmg_k3"]["max"] < 1e-4
+    with pytest.raises(SystemExit, match="replay with the record.s pmg-eval arguments"):
+        R.main(["replay", str(store), "--", *[a if a != "2" else "1" for a in args]])
+    assert (pmg.sampler.sample_with, pmg.sampler.output) == real[:2]

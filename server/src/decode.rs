@@ -651,7 +651,13 @@ mod tests {
         let n = 60;
         let mut raw = frames(n);
         for t in 0..n {
-            let vz = if t < 10 { 0.01 } else if t < 36 { 0.02 } else { 0.1 };
+            let vz = if t < 10 {
+                0.01
+            } else if t < 36 {
+                0.02
+            } else {
+                0.1
+            };
             set(&mut raw, t, ROOT_LIN_VEL + 1, vz);
         }
         let mut given = vec![false; n];
@@ -659,9 +665,8 @@ mod tests {
         given[30] = true;
         set(&mut raw, 30, 3, 0.4);
         let r = decode_root(&raw, &given, &vec![true; n]);
-        let step = |t: usize| {
-            (r.root[t][0] - r.root[t - 1][0]).hypot(r.root[t][2] - r.root[t - 1][2])
-        };
+        let step =
+            |t: usize| (r.root[t][0] - r.root[t - 1][0]).hypot(r.root[t][2] - r.root[t - 1][2]);
         // past the last it goes on at the keyframes' pace, its steps keeping their shape
         let mean = (31..n).map(step).sum::<f64>() / (n - 31) as f64;
         assert!((mean - 0.02).abs() < 1e-6, "{mean}");
