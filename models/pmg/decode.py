@@ -14,33 +14,34 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   to a consecutive given pair, ``ease``). The motion leaves a and
   arrives at b exactly. Before the first given frame the path is integrated backwards
   from it, after the last forwards;
-- the steps between two given frames are scaled by the travel ratio
-  (``travel_ratio``: the given frames' displacement projected on the model's integrated
-  one, as a share of it, in [0, 1]) before the mismatch is spread; beyond the first
-  (last) given frame the steps and the turn are scaled by the ratio of the first (last)
-  span with a generated frame inside, lowered where the model's mean step there is longer
-  than that span's pace (``beyond_ratio``: its keyframe displacement per frame). On
-  motion it does not know, the model walks where the keyframes stand (a punch, a sword fight), or another way than they go, and walks
-  on past the last keyframe. With the length ratio alone (``|k| / |m|``, at most 1) a
-  span walked across or against the keyframes' way kept its steps; projected, the joint
-  error on the CMU windows (the default model, cached samples of pmg-eval's seed-0
-  placements, K = 1 / 3) went from 39.6 / 38.2 to 34.6 / 36.4 cm at 2 given frames
-  (lerp 39.8), 22.8 / 21.0 to 21.4 / 20.7 at 4 (lerp 23.7), 12.5 / 12.6 to 12.3 / 12.4 at
-  8; on the Bandai test takes 16.0 / 15.7 to 15.8 / 15.4 at 2, 8.8 / 8.4 unchanged at 4.
-  When the length ratio came in (against no ratio), on 33 windows of CMU clips, which
-  it never saw (models/scripts/cmu_clip_folder.py; K = 3, 2 placements each, the same
-  samples throughout), the joint error at 2 given frames went from 67.1 to 42.2 cm with
-  the steps scaled beyond the ends, 41.6 with them scaled between given frames too (lerp
-  41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4). On the Bandai test takes: 18.1
-  to 16.2 cm at 2 given frames, 8.7 to 8.0 at 4. Scaling the turn beyond the ends too,
-  with the pose spread below: 40.5 and 23.4 on the CMU windows, 16.1 and 7.9 on Bandai.
-  The pace limit came later: past the last keyframe the model walked at its training
-  walks' pace where the CMU takes walk slower or stop (a careful walk over uneven ground:
-  the keyframes 0.54 m/s, the model 0.79 beyond them, the take 0.47). pmg-eval on the
-  CMU windows, seeds 0 to 3 (K = 3): 36.3 / 42.2 / 41.1 / 38.2 cm at 2 given frames
-  before it, 36.1 / 40.5 / 39.7 / 37.8 with it (lerp 39.8 / 42.0 / 40.7 / 39.3); at 4,
-  22.98 to 22.72 on average (seed 2 21.2 to 21.6; lerp 25.54). The Bandai test takes
-  (15.4 / 8.3 at 2 / 4) and clip 012314 did not move by 0.05 cm;
+- the steps between two given frames are scaled by the travel ratio (``travel_ratio``:
+  the given frames' displacement projected on the model's integrated one, as a share of
+  it, in [0, 1]) before the mismatch is spread; beyond the first (last) given frame the
+  steps and the turn are scaled by the ratio of the first (last) span with a generated
+  frame inside, lowered where the model's mean step there is longer than that span's
+  pace (``beyond_ratio``: its keyframe displacement per frame). On motion it does not
+  know, the model walks where the keyframes stand (a punch, a sword fight), or another
+  way than they go, and walks on past the last keyframe. With the length ratio alone
+  (``|k| / |m|``, at most 1) a span walked across or against the keyframes' way kept its
+  steps; projected, the joint error on the CMU windows (the default model, cached
+  samples of pmg-eval's seed-0 placements, K = 1 / 3) went from 39.6 / 38.2 to 34.6 /
+  36.4 cm at 2 given frames (lerp 39.8), 22.8 / 21.0 to 21.4 / 20.7 at 4 (lerp 23.7),
+  12.5 / 12.6 to 12.3 / 12.4 at 8; on the Bandai test takes 16.0 / 15.7 to 15.8 / 15.4
+  at 2, 8.8 / 8.4 unchanged at 4. When the length ratio came in (against no ratio), on
+  33 windows of CMU clips, which it never saw (models/scripts/cmu_clip_folder.py; K = 3,
+  2 placements each, the same samples throughout), the joint error at 2 given frames
+  went from 67.1 to 42.2 cm with the steps scaled beyond the ends, 41.6 with them scaled
+  between given frames too (lerp 41.1); at 4 given frames from 30.9 to 24.0 (lerp 24.4).
+  On the Bandai test takes: 18.1 to 16.2 cm at 2 given frames, 8.7 to 8.0 at 4. Scaling
+  the turn beyond the ends too, with the pose spread below: 40.5 and 23.4 on the CMU
+  windows, 16.1 and 7.9 on Bandai. The pace limit came later: past the last keyframe the
+  model walked at its training walks' pace where the CMU takes walk slower or stop (a
+  careful walk over uneven ground: the keyframes 0.54 m/s, the model 0.79 beyond them,
+  the take 0.47). pmg-eval on the CMU windows, seeds 0 to 3 (K = 3): 36.3 / 42.2 / 41.1
+  / 38.2 cm at 2 given frames before it, 36.1 / 40.5 / 39.7 / 37.8 with it (lerp 39.8 /
+  42.0 / 40.7 / 39.3); at 4, 22.98 to 22.72 on average (seed 2 21.2 to 21.6; lerp
+  25.54). The Bandai test takes (15.4 / 8.3 at 2 / 4) and clip 012314 did not move by
+  0.05 cm;
 - the XZ velocity and height channels jitter from frame to frame as the poses do, so
   both go through the poses' Gaussian (``pmg.smooth.gaussian``, sigma 1 frame, over the
   generated frames) before anything else uses them. Root acceleration on the CMU windows
