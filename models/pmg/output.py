@@ -10,7 +10,8 @@ order (docs/contract.md section 7).
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
    joint within the bundle's contact height of the floor (``foot_lock``);
-4. ``pmg.floor``: the body lifted where a foot is below the floor;
+4. ``pmg.floor``: the body lifted where a foot is below the floor, and a foot still
+   below it next to a given frame (where the lift fades out) raised by leg IK;
 5. given frames are set to the given poses exactly (the stages above reproduce them to
    round-off; this makes it exact);
 6. the placement (``pmg.motion.output_placement``) to world space, and the rotations of
@@ -59,7 +60,7 @@ def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray
         if foot_lock:
             contact = footlock.contacts(raw[lo:hi, PMG_CONTACT], p, level, contact_height)
             p = footlock.lock_feet(p, contact, given[lo:hi], lengths[lo:hi])
-        out[lo:hi] = floor.lift(p, given[lo:hi], level)
+        out[lo:hi] = floor.plant(floor.lift(p, given[lo:hi], level), given[lo:hi], level, lengths[lo:hi])
     out[given] = decoded[given]
     return out, offsets
 

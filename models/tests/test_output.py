@@ -541,6 +541,33 @@ def test_floor_lifts_sinking_feet_and_leaves_keyframes_and_a_lower_floor_alone()
     assert floor.floor_level(np.zeros((0, 22, 3))) == 0.0
 
 
+def test_a_foot_still_under_the_floor_next_to_a_keyframe_is_raised_by_leg_ik():
+    n = 30
+    pose = _pose()
+    pose[:, 1] -= pose[:, 1].min()
+    p = np.repeat(pose[None], n, axis=0)
+    p[10:25, :, 1] -= 0.08  # the body sinks 8 cm right after the keyframe at frame 9
+    given = np.zeros(n, bool)
+    given[[0, 9]] = True
+    lengths = np.repeat(skeleton.bone_lengths(skeleton.skeleton_offsets(pose))[None], n, axis=0)
+    lifted = floor.lift(p, given, 0.0)
+    assert lifted[10:15, floor.FEET, 1].min() < -0.03  # where the lift fades in, feet are still under
+    out = floor.plant(lifted, given, 0.0, lengths)
+    assert out[:, floor.FEET, 1].min() > -1e-9  # no ankle or ball of the foot under the floor
+    np.testing.assert_array_equal(out[given], p[given])  # the keyframes do not move
+    for t in range(n):  # the bones keep their lengths
+        np.testing.assert_allclose(skeleton.skeleton_offsets(out[t]), skeleton.skeleton_offsets(pose), atol=1e-9)
+    legs = [j for leg in footlock.LEGS for j in leg[1:4]]  # knees, ankles, balls of the feet
+    others = [j for j in range(22) if j not in legs]
+    np.testing.assert_array_equal(out[:, others], lifted[:, others])
+    # frames whose feet were on or above the floor do not move
+    fine = lifted[:, floor.FEET, 1].min(axis=1) >= 0.0
+    assert fine.sum() > 10
+    np.testing.assert_array_equal(out[fine], lifted[fine])
+    # a raised ankle stays above its old place (x, z kept unless out of the leg's reach)
+    np.testing.assert_allclose(out[10:15, [7, 8]][..., [0, 2]], lifted[10:15, [7, 8]][..., [0, 2]], atol=1e-6)
+
+
 def test_consecutive_given_frames_carry_their_velocity_into_the_generated_frames():
     n = 30
     raw = _raw_still(n, _pose())

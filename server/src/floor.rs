@@ -18,11 +18,19 @@
 //!    frame / FADE)`, so keyframes stay where they are and the motion does not jump
 //!    next to them; every joint's y is raised by the faded lift.
 //!
+//! 5. ([`plant`]) a generated frame's foot still under the floor (next to a given frame,
+//!    where the lift fades out) is raised by leg IK: the ankle to the floor
+//!    ([`two_bone_ik`], the knee bending in its own plane), the ball of the foot
+//!    re-aimed at its own point raised to the floor, at its bone's length and no lower
+//!    than the floor while the bone reaches it (the figures are in `pmg.floor.plant`).
+//!
 //! It runs last, after the rigid skeleton and the foot lock: the lock re-aims a foot
 //! bone when it pins the ankle and the ball of the foot apart, and that can take the
 //! ball under the floor. A lift is vertical, so a pinned foot stays pinned.
 
 use crate::decode::{Joints, FADE};
+use crate::footlock::{two_bone_ik, LEGS};
+use crate::skeleton::{add, norm, scale, sub, Lengths};
 use crate::smooth::{self, windowed};
 
 /// The ankles and balls of the feet.
@@ -60,6 +68,50 @@ pub fn lift(joints: &mut [Joints], given: &[bool], floor: f64) {
             .map_or(1.0, |d| (d as f64 / FADE as f64).min(1.0));
         for joint in p.iter_mut() {
             joint[1] += up[t] * fade;
+        }
+    }
+}
+
+/// The ball of the foot at `length` from `ankle`, aimed at `target`, and no lower than
+/// `floor` while the bone reaches it (the foot then lies flat on the floor, its heading
+/// that of the aim, else of the `old` foot bone, else +Z).
+fn ball(ankle: [f64; 3], target: [f64; 3], old: [f64; 3], length: f64, floor: f64) -> [f64; 3] {
+    let f = sub(target, ankle);
+    let f = scale(f, length / norm(f).max(1e-12));
+    if ankle[1] + f[1] >= floor {
+        return add(ankle, f);
+    }
+    let h = (floor - ankle[1]).clamp(-length, length);
+    let o = sub(old, ankle);
+    let xz = [[f[0], f[2]], [o[0], o[2]]]
+        .into_iter()
+        .find(|d| d[0].hypot(d[1]) > 1e-9)
+        .unwrap_or([0.0, 1.0]);
+    let r = (length * length - h * h).max(0.0).sqrt() / xz[0].hypot(xz[1]);
+    [ankle[0] + xz[0] * r, ankle[1] + h, ankle[2] + xz[1] * r]
+}
+
+/// Raises by leg IK each generated frame's foot that is still below `floor` after
+/// [`lift`]: the ankle to the floor, the ball of the foot re-aimed (module doc, step 5).
+/// `lengths`: the bone lengths per frame. Given frames, and feet on or above the floor,
+/// do not move.
+pub fn plant(joints: &mut [Joints], given: &[bool], floor: f64, lengths: &[Lengths]) {
+    for (t, p) in joints.iter_mut().enumerate() {
+        if given[t] {
+            continue;
+        }
+        for (hip, knee, ankle, foot, _, _) in LEGS {
+            if p[ankle][1].min(p[foot][1]) >= floor {
+                continue;
+            }
+            let (mut ta, mut tf) = (p[ankle], p[foot]);
+            ta[1] = ta[1].max(floor);
+            tf[1] = tf[1].max(floor);
+            let l = &lengths[t];
+            let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
+            p[foot] = ball(a, tf, p[foot], l[foot], floor);
+            p[knee] = k;
+            p[ankle] = a;
         }
     }
 }
@@ -116,6 +168,50 @@ mod tests {
         let want = high.clone();
         lift(&mut high, &given, 0.0);
         assert_eq!(high, want);
+    }
+
+    #[test]
+    fn a_foot_still_under_the_floor_next_to_a_keyframe_is_raised_by_leg_ik() {
+        use crate::footlock::LEGS;
+        use crate::skeleton::tests::rigid_pose;
+        use crate::skeleton::{pose_bone_lengths, skeleton_offsets};
+        let n = 30;
+        let mut pose = rigid_pose(0.4, [0.0, 0.0, 0.0]);
+        let low = pose.iter().map(|j| j[1]).fold(f64::INFINITY, f64::min);
+        for j in pose.iter_mut() {
+            j[1] -= low;
+        }
+        let mut p = vec![pose; n];
+        for f in &mut p[10..25] {
+            for j in f.iter_mut() {
+                j[1] -= 0.08; // the body sinks 8 cm right after the keyframe at frame 9
+            }
+        }
+        let mut given = vec![false; n];
+        given[0] = true;
+        given[9] = true;
+        let lengths = vec![pose_bone_lengths(&pose); n];
+        lift(&mut p, &given, 0.0);
+        let lifted = p.clone();
+        assert!(lowest_foot(&lifted[11]) < -0.03); // where the lift fades in
+        plant(&mut p, &given, 0.0, &lengths);
+        let legs: Vec<usize> = LEGS.iter().flat_map(|l| [l.1, l.2, l.3]).collect();
+        for t in 0..n {
+            assert!(
+                lowest_foot(&p[t]) > -1e-9,
+                "frame {t}: {}",
+                lowest_foot(&p[t])
+            );
+            let (a, b) = (skeleton_offsets(&p[t]), skeleton_offsets(&pose));
+            for j in 0..22 {
+                for c in 0..3 {
+                    assert!((a[j][c] - b[j][c]).abs() < 1e-9, "frame {t} joint {j}");
+                }
+                if !legs.contains(&j) || given[t] || lowest_foot(&lifted[t]) >= 0.0 {
+                    assert_eq!(p[t][j], lifted[t][j], "frame {t} joint {j} moved");
+                }
+            }
+        }
     }
 
     #[test]

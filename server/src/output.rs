@@ -12,7 +12,8 @@
 //! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
 //!    channels, or a foot joint within the bundle's contact height of the floor (the
 //!    request's `foot_lock`), on the bone lengths of those offsets;
-//! 4. [`floor`](crate::floor): the body lifted where a foot is below the floor;
+//! 4. [`floor`](crate::floor): the body lifted where a foot is below the floor, and a
+//!    foot still below it next to a given frame (where the lift fades) raised by leg IK;
 //! 5. given frames set to the given poses exactly (the stages above reproduce them to
 //!    round-off; this makes it exact);
 //! 6. the placement ([`Canonical::placement`]) to world space, and the rotations of the
@@ -98,6 +99,7 @@ fn canonical(
             rigid
         };
         floor::lift(&mut run, &given[lo..hi], level);
+        floor::plant(&mut run, &given[lo..hi], level, &lengths[lo..hi]);
         out[lo..hi].copy_from_slice(&run);
     }
     for (t, &g) in given.iter().enumerate() {
