@@ -295,11 +295,9 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
                 paces.append(float(np.linalg.norm(raw[b, [1, 3]] - raw[a, [1, 3]])) / span)
         # beyond the given frames the nearest span's ratio scales the travel and the turn,
         # lowered so that the model's mean step there is no longer than that span's pace
-        r0, r1 = (ratios[0], ratios[-1]) if ratios else (1.0, 1.0)
         last = anchors[-1]
-        if ratios:
-            r0 = beyond_ratio(r0, paces[0], v[lo:a0])
-            r1 = beyond_ratio(r1, paces[-1], v[last:hi - 1])
+        r0 = beyond_ratio(ratios[0], paces[0], v[lo:a0]) if ratios else 1.0
+        r1 = beyond_ratio(ratios[-1], paces[-1], v[last:hi - 1]) if ratios else 1.0
         for t in range(a0 - 1, lo - 1, -1):  # backwards from the first given frame
             phi[t] = phi[t + 1] - r0 * 2.0 * w[t]
             xz[t] = xz[t + 1] - r0 * _step(v[t], phi[t + 1])

@@ -35,7 +35,7 @@ from __future__ import annotations
 import numpy as np
 
 from .decode import FADE
-from .footlock import LEGS, two_bone_ik
+from .footlock import LEGS, aim_foot, two_bone_ik
 from .smooth import windowed
 
 FEET = (7, 8, 10, 11)  # ankles and balls of the feet
@@ -71,8 +71,7 @@ def _ball(ankle: np.ndarray, target: np.ndarray, old: np.ndarray, length: float,
     """The ball of the foot at ``length`` from ``ankle``, aimed at ``target``, and no lower
     than ``floor`` while the bone reaches it (the foot then lies flat on the floor, its
     heading that of the aim, else of the ``old`` foot bone, else +Z)."""
-    f = target - ankle
-    f = f / max(float(np.linalg.norm(f)), 1e-12) * length
+    f = aim_foot(ankle, target, old - ankle, length) - ankle
     if ankle[1] + f[1] >= floor:
         return ankle + f
     h = float(np.clip(floor - ankle[1], -length, length))

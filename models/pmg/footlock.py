@@ -175,6 +175,14 @@ def two_bone_ik(hip: np.ndarray, knee: np.ndarray, target: np.ndarray, l1: float
     return hip + a * u + h * kp, hip + d * u
 
 
+def aim_foot(ankle: np.ndarray, target: np.ndarray, fallback: np.ndarray, length: float) -> np.ndarray:
+    """The ball of the foot [3] at ``length`` from ``ankle``, toward ``target`` (along
+    ``fallback`` when the target is within 1e-9 m of the ankle)."""
+    f = target - ankle
+    f = fallback if float(np.linalg.norm(f)) < 1e-9 else f
+    return ankle + f / np.linalg.norm(f) * length
+
+
 def contacts(channels: np.ndarray, joints: np.ndarray, floor: float, contact_height) -> np.ndarray:
     """Contact [N, 4] (1.0 or the channel) of the 4 foot joints (step 1): the raw contact
     ``channels`` [N, 4], raised to 1 where the joint of ``joints`` [N, 22, 3] is less than
@@ -203,9 +211,6 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
             ta[[0, 2]] += df[t] + da[t]
             tf[[0, 2]] += df[t] + (1.0 - wf[t]) * da[t]
             k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
-            f = tf - a
-            nf = float(np.linalg.norm(f))
-            f = (out[t, foot] - out[t, ankle]) if nf < 1e-9 else f
+            out[t, foot] = aim_foot(a, tf, out[t, foot] - out[t, ankle], lengths[t, foot])
             out[t, knee], out[t, ankle] = k, a
-            out[t, foot] = a + f / np.linalg.norm(f) * lengths[t, foot]
     return out

@@ -30,6 +30,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import pmg.sampler as sampler  # noqa: E402
 from pmg import evaluate  # noqa: E402
+from pmg.motion import NUM_JOINTS  # noqa: E402
 
 _SIGNATURE = inspect.signature(sampler.sample_with)
 
@@ -74,7 +75,7 @@ def _final_output_only(real):
 
     def output(raw, given, transform, *, known=None, **kw):
         if known is not None:
-            return SimpleNamespace(joints=np.zeros((len(raw), 22, 3), np.float32))
+            return SimpleNamespace(joints=np.zeros((len(raw), NUM_JOINTS, 3), np.float32))
         return real(raw, given, transform, **kw)
 
     return output

@@ -29,8 +29,8 @@
 //! ball under the floor. A lift is vertical, so a pinned foot stays pinned.
 
 use crate::decode::{Joints, FADE};
-use crate::footlock::{two_bone_ik, LEGS};
-use crate::skeleton::{add, norm, scale, sub, Lengths};
+use crate::footlock::{aim_foot, two_bone_ik, LEGS};
+use crate::skeleton::{add, sub, Lengths};
 use crate::smooth::{self, windowed};
 
 /// The ankles and balls of the feet.
@@ -76,8 +76,7 @@ pub fn lift(joints: &mut [Joints], given: &[bool], floor: f64) {
 /// `floor` while the bone reaches it (the foot then lies flat on the floor, its heading
 /// that of the aim, else of the `old` foot bone, else +Z).
 fn ball(ankle: [f64; 3], target: [f64; 3], old: [f64; 3], length: f64, floor: f64) -> [f64; 3] {
-    let f = sub(target, ankle);
-    let f = scale(f, length / norm(f).max(1e-12));
+    let f = sub(aim_foot(ankle, target, sub(old, ankle), length), ankle);
     if ankle[1] + f[1] >= floor {
         return add(ankle, f);
     }

@@ -218,6 +218,16 @@ pub fn two_bone_ik(
     )
 }
 
+/// The ball of the foot at `length` from `ankle`, toward `target` (along `fallback` when
+/// the target is within 1e-9 m of the ankle).
+pub fn aim_foot(ankle: [f64; 3], target: [f64; 3], fallback: [f64; 3], length: f64) -> [f64; 3] {
+    let mut f = sub(target, ankle);
+    if norm(f) < 1e-9 {
+        f = fallback;
+    }
+    add(ankle, scale(f, length / norm(f)))
+}
+
 /// Contact of the 4 foot joints per frame (1.0 or the channel): the raw contact
 /// `channels`, raised to 1 where the joint of `joints` is less than `contact_height`
 /// above `floor` (`pmg.footlock.contacts`).
@@ -278,13 +288,9 @@ pub fn lock_feet(
             }
             let l = &lengths[t];
             let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
-            let mut f = sub(tf, a);
-            if norm(f) < 1e-9 {
-                f = sub(p[foot], p[ankle]);
-            }
+            p[foot] = aim_foot(a, tf, sub(p[foot], p[ankle]), l[foot]);
             p[knee] = k;
             p[ankle] = a;
-            p[foot] = add(a, scale(f, l[foot] / norm(f)));
         }
     }
     out
