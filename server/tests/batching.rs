@@ -354,6 +354,9 @@ fn a_long_job_is_not_overtaken_forever() {
     wait_until(10, "the feeder's jobs run", || handle.stats().finished >= 3);
     let big_submitted = Instant::now();
     let mut big = handle.submit(simple(&bundle, 196, 10, 1)).unwrap();
+    // a small job the feeder submits while `submit` runs may be queued ahead of the big
+    // one: only those submitted after it returned are surely behind it
+    let big_queued = Instant::now();
     let until = big_submitted + Duration::from_secs(60);
     let done = loop {
         match big.try_recv() {
@@ -378,7 +381,7 @@ fn a_long_job_is_not_overtaken_forever() {
             .lock()
             .unwrap()
             .iter()
-            .filter(|(at, _)| *at > big_submitted)
+            .filter(|(at, _)| *at > big_queued)
             .count()
             >= 3
     });
@@ -390,13 +393,13 @@ fn a_long_job_is_not_overtaken_forever() {
         .unwrap()
         .iter()
         .copied()
-        .filter(|(at, _)| *at > big_submitted)
+        .filter(|(at, _)| *at > big_queued)
         .collect();
     for (at, admitted) in &later {
         assert!(
             *admitted > big_admitted,
-            "a small job submitted {:?} after the big one started {:?} before it",
-            *at - big_submitted,
+            "a small job submitted {:?} after the big one was queued started {:?} before it",
+            *at - big_queued,
             big_admitted - *admitted
         );
     }
