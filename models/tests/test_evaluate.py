@@ -358,11 +358,12 @@ def test_script_rejects_bad_options(tmp_path):
         E.main(["--bundle", str(TINY), "--stages", "0"])
 
 
-def _replay_eval():
+def _script(name: str):
+    """models/scripts/NAME.py as a module."""
     import importlib.util
 
-    path = Path(__file__).resolve().parents[1] / "scripts" / "replay_eval.py"
-    spec = importlib.util.spec_from_file_location("replay_eval", path)
+    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
+    spec = importlib.util.spec_from_file_location(name, path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -375,7 +376,7 @@ def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tm
     import pmg.footlock
     import pmg.sampler
 
-    R = _replay_eval()
+    R = _script("replay_eval")
     real = (pmg.sampler.sample_with, pmg.sampler.output, pmg.footlock.lock_feet)
     store = tmp_path / "samples.pkl"
     args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
@@ -396,3 +397,37 @@ def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tm
     with pytest.raises(SystemExit, match="replay with the record.s pmg-eval arguments"):
         R.main(["replay", str(store), "--", *[a if a != "2" else "1" for a in args]])
     assert (pmg.sampler.sample_with, pmg.sampler.output) == real[:2]
+
+
+def test_unseen_eval_pools_the_done_when_figures_of_several_seeds(synth, tmp_path, capsys):
+    """scripts/unseen_eval.py: one pmg-eval run per seed (new placements of the given
+    frames), each criterion's values averaged over the seeds and its rule applied to the
+    means; 'every seed' is the AND of the seeds' own verdicts; runs of other settings are
+    refused."""
+    U = _script("unseen_eval")
+    out = tmp_path / "unseen.json"
+    rc = U.main(["--bundle", str(TINY), "--data", str(synth), "--seeds", "2", "--threads", "1", "--json", str(out),
+                 "--", "--steps", "3", "--control-frames", "40", "--travel-frames", "40"])
+    assert rc == 0
+    res = json.loads(out.read_text())
+    runs, rows = res["runs"], res["rows"]
+    assert res["seeds"] == [0, 1] and [r["settings"]["seed"] for r in runs] == [0, 1]
+    assert runs[0]["mpjpe_m"] != runs[1]["mpjpe_m"]  # other placements, other noise
+    assert [r["criterion"] for r in rows] == [c["criterion"] for c in runs[0]["done_when"]]
+    for i, row in enumerate(rows):
+        seeds = [r["done_when"][i] for r in runs]
+        assert row["holds_per_seed"] == [c["holds"] for c in seeds]
+        assert row["every_seed"] == all(c["holds"] is True for c in seeds)
+    err2 = rows[0]
+    assert err2["criterion"].startswith("mean joint error") and "2 given frames" in err2["criterion"]
+    for k in ("pmg_k1", "pmg_k3", "lerp"):
+        assert err2["over_seeds"][k] == pytest.approx(np.mean([r["mpjpe_m"]["given_2"][k] for r in runs]))
+    assert err2["mean_holds"] == (max(err2["over_seeds"]["pmg_k1"], err2["over_seeds"]["pmg_k3"])
+                                  <= err2["over_seeds"]["lerp"])
+    kf = next(r for r in rows if r["criterion"].startswith("keyframes met"))
+    assert kf["over_seeds"]["max_m"] == max(r["done_when"][rows.index(kf)]["values"]["max_m"] for r in runs)
+    assert "| criterion | seed 0 | seed 1 |" in capsys.readouterr().out
+    other = json.loads(json.dumps(runs[1]))
+    other["done_when"] = other["done_when"][1:]
+    with pytest.raises(ValueError, match="Done-when rows differ"):
+        U.aggregate([runs[0], other])
