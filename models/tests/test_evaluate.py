@@ -12,6 +12,7 @@ from pmg import evaluate as E
 from pmg import motion as M
 from pmg.bundle import load_bundle
 from pmg.data import synth_clip, write_synthetic_dataset
+from script_support import load_script
 
 TINY = Path(__file__).resolve().parents[1] / "bundles" / "tiny"
 
@@ -358,17 +359,6 @@ def test_script_rejects_bad_options(tmp_path):
         E.main(["--bundle", str(TINY), "--stages", "0"])
 
 
-def _script(name: str):
-    """models/scripts/NAME.py as a module."""
-    import importlib.util
-
-    path = Path(__file__).resolve().parents[1] / "scripts" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
-
-
 def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tmp_path):
     """scripts/replay_eval.py: a replay of the stored samples reproduces the recorded run's
     figures; a variant of the output stages (no foot lock) changes the slide and keeps the
@@ -376,7 +366,7 @@ def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tm
     import pmg.footlock
     import pmg.sampler
 
-    R = _script("replay_eval")
+    R = load_script("replay_eval")
     real = (pmg.sampler.sample_with, pmg.sampler.output, pmg.footlock.lock_feet)
     store = tmp_path / "samples.pkl"
     args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
@@ -404,7 +394,7 @@ def test_unseen_eval_pools_the_done_when_figures_of_several_seeds(synth, tmp_pat
     frames), each criterion's values averaged over the seeds and its rule applied to the
     means; 'every seed' is the AND of the seeds' own verdicts; runs of other settings are
     refused."""
-    U = _script("unseen_eval")
+    U = load_script("unseen_eval")
     out = tmp_path / "unseen.json"
     rc = U.main(["--bundle", str(TINY), "--data", str(synth), "--seeds", "2", "--threads", "1", "--json", str(out),
                  "--", "--steps", "3", "--control-frames", "40", "--travel-frames", "40"])

@@ -1,23 +1,13 @@
 """models/scripts/mix_parts_folder.py: body-part mixes of two clips, and the training
 folder it writes."""
 
-import importlib.util
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from pmg import data as pdata
 from pmg import skeleton as S
 from pmg.data import write_synthetic_dataset
-
-
-def _script():
-    path = Path(__file__).resolve().parents[1] / "scripts" / "mix_parts_folder.py"
-    spec = importlib.util.spec_from_file_location("mix_parts_folder", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+from script_support import load_script
 
 
 @pytest.fixture(scope="module")
@@ -33,7 +23,7 @@ def _joints(root, cid):
 
 
 def test_a_mix_has_the_body_of_one_clip_and_the_arms_of_the_other(synth):
-    X = _script()
+    X = load_script("mix_parts_folder")
     ids = pdata.read_split(synth, "train")
     a, b = _joints(synth, ids[0]), _joints(synth, ids[1])
     assert np.abs(X.mix(a, a) - a).max() < 1e-5  # a clip mixed with itself is itself
@@ -51,7 +41,7 @@ def test_a_mix_has_the_body_of_one_clip_and_the_arms_of_the_other(synth):
 
 
 def test_the_folder_holds_the_train_clips_and_the_mixes(synth, tmp_path):
-    X = _script()
+    X = load_script("mix_parts_folder")
     out = tmp_path / "mixed"
     assert X.main(["--src", str(synth), "--out", str(out), "--mixes", "5"]) == 0
     train = pdata.read_split(synth, "train")
