@@ -20,7 +20,9 @@ samples, 3,000 steps from the default model's step 20,000, against a control run
 Bandai folder alone: joint error on the CMU windows at 2 / 4 given frames 38.02 / 22.43 cm
 against 38.73 / 23.66, on the Bandai test takes 13.32 / 8.60 against 14.23 / 9.13, clip
 012314 unchanged. A hint, not yet a result: the control moves by as much between its own
-checkpoints.
+checkpoints. Taken on to step 26,000, it is level with the default model: ahead in 3 of
+the 6 cells (the CMU windows, 012314 and the Bandai takes at 2 and 4 given frames) and
+behind in the other 3.
 """
 
 from __future__ import annotations
