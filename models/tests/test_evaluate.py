@@ -421,3 +421,46 @@ def test_unseen_eval_pools_the_done_when_figures_of_several_seeds(synth, tmp_pat
     other["done_when"] = other["done_when"][1:]
     with pytest.raises(ValueError, match="Done-when rows differ"):
         U.aggregate([runs[0], other])
+
+
+def test_walk_stance_share_tells_a_planted_foot_from_one_that_slides_with_the_body():
+    """scripts/walk_stance.py: over an ankle's contact span, 1 when the foot moves with the
+    body, 0 when it stays where it was planted; NaN with no span long enough."""
+    W = load_script("walk_stance")
+    n = 20
+    body = np.repeat(_pose()[None], n, axis=0).astype(np.float64)
+    body[..., 2] += 0.05 * np.arange(n)[:, None]  # the whole body carried along +Z
+    contact = np.zeros((n, 4))
+    contact[2:12, 0] = 1.0  # the left ankle (joint 7) in contact for 10 frames
+    assert W.stance_share(body, contact) == pytest.approx(1.0)
+    planted = body.copy()
+    planted[2:12, 7] = planted[2, 7]  # ... and now it stays where it was put down
+    assert W.stance_share(planted, contact) == pytest.approx(0.0)
+    flicker = np.zeros((n, 4))
+    flicker[2:2 + W.MIN_SPAN - 1, 0] = 1.0
+    assert np.isnan(W.stance_share(body, flicker))
+
+
+def test_walk_stance_runs_on_the_tiny_bundle_and_measures_a_variant(tmp_path, capsys):
+    """The script end to end: one row per prompt and seed; a variant without the foot lock
+    changes the returned motion's slide but not the stance share, which is measured before
+    the lock."""
+    import pmg.footlock
+
+    W = load_script("walk_stance")
+    real = pmg.footlock.lock_feet
+    args = ["--bundle", str(TINY), "--prompt", "a person walks forward", "--frames", "40", "--seeds", "2",
+            "--threads", "1"]
+    assert W.main([*args, "--json", str(tmp_path / "a.json")]) == 0
+    variant = tmp_path / "nolock.py"
+    variant.write_text("import pmg.footlock as L\nL.lock_feet = lambda p, contact, given, lengths: p\n")
+    try:
+        assert W.main([*args, "--variant", str(variant), "--json", str(tmp_path / "b.json")]) == 0
+    finally:
+        pmg.footlock.lock_feet = real
+    a, b = (json.loads((tmp_path / f"{x}.json").read_text())["rows"] for x in "ab")
+    assert [(r["prompt"], r["seed"]) for r in a] == [("a person walks forward", 0), ("a person walks forward", 1)]
+    assert all(set(r) >= {"travel_m", "slide_m_s", "root_acc", "joint_acc", "stance_share"} for r in a)
+    assert [r["stance_share"] for r in a] == [r["stance_share"] for r in b]
+    assert [r["slide_m_s"] for r in a] != [r["slide_m_s"] for r in b]
+    assert "| a person walks forward |" in capsys.readouterr().out
