@@ -9,7 +9,11 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    that labels the given frames' contacts (``pmg.motion.keyframe_raw267``). Why the
    height: the channel alone leaves a foot that skims the floor unlocked, and on clips
    the model never saw that was most of the slide (a foot under 5 cm with the channel
-   off: 10% of the planted pairs, at 1.5 m/s);
+   off: 10% of the planted pairs, at 1.5 m/s). Except in the channel's swings
+   (``swings``: at least SWING_MIN frames off, between two frames on): the model's feet
+   swing low, and the height rule made two steps and the swing between them one long
+   contact run, which the reach rule (step 2) then cut, so the foot slid to its next pin
+   along the floor during what was a step;
 2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
    given frame; else at the given frames' positions (so a keyframe is never moved),
    held before the first and after the last and moving linearly from one to the next
@@ -55,6 +59,27 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    kept. A target out of the leg's reach is brought within it (the ankle gets as close as
    the leg allows).
 
+6. (``lift_swings``) in each swing of the ball's channel that holds no given frame, the
+   ball is raised to at least ``SWING_CLEARANCE sin(pi u)`` above the floor, the ankle by
+   as much, by the IK of step 5. In the swings of text-only walks the balls of the model's
+   feet peak at 7.1 / 1.9 / 8.1 / 6.6 cm (median per prompt, before the lock; the 4
+   prompts x 4 seeds of ``models/scripts/walk_stance.py``), those of the real Bandai
+   walks at 9.6 (1,504 swings of the clips whose caption starts with "a person walks
+   forward", mirrors included; 10th percentile 6.8): a swing that low reads as a shuffle.
+
+What the swing rule of step 1 and step 6 did (2026-12-24, the default model; before /
+after): on the 16 text-only walks (walk_stance.py: "a person walks forward", "... like
+an old person", "... as if exhausted", "... femininely") the planted-foot slide went from
+0.48 / 0.60 / 0.28 / 0.86 to 0.33 / 0.46 / 0.33 / 0.35 m/s and the all-joint acceleration
+from 7.5 / 3.9 / 6.2 / 7.1 to 5.5 / 3.7 / 5.0 / 5.7 m/s^2. On stored samples
+(``models/scripts/replay_eval.py``, K = 3): the Bandai test takes' slide from 0.185 to
+0.130 m/s (real 0.214), their all-joint acceleration from 5.61 to 5.01 m/s^2 (real
+4.25), their joint error at 2 / 4 given frames from 15.37 / 8.29 to 15.07 / 7.92 cm; the
+CMU windows' slide (4 placements) from 0.087-0.102 to 0.065-0.074 m/s (real 0.072), their
+joint error unchanged to 0.02 cm; clip 012314 (20 placements) unchanged.
+The swing rule alone, without the lift, took the Bandai slide to 0.298 m/s: pmg-eval
+counts a ball under 5 cm as planted, and the low swings were then counted as sliding.
+
 Bones stay rigid and frames with w = 0 for both joints of a foot are not touched. The
 Rust service does the same (server/src/footlock.rs).
 """
@@ -67,6 +92,12 @@ from .decode import runs
 from .motion import FOOT_CONTACT_JOINTS
 
 BLEND = 3  # a span cut by the reach rule goes on 2 BLEND frames after the cut
+#: A run of at least this many frames with a contact channel off, between two frames with
+#: it on, is a swing: the foot is in the air whatever its height (step 1, ``swings``).
+SWING_MIN = 3
+#: In a swing the ball of the foot clears the floor by at least SWING_CLEARANCE sin(pi u)
+#: metres, u the share of the swing gone (``lift_swings``).
+SWING_CLEARANCE = 0.08
 #: Frames over which a lock's displacement fades out beyond a span; two anchors (span
 #: frames or given frames) at most 2 BRIDGE frames apart are bridged instead.
 BRIDGE = 8
@@ -183,13 +214,51 @@ def aim_foot(ankle: np.ndarray, target: np.ndarray, fallback: np.ndarray, length
     return ankle + f / np.linalg.norm(f) * length
 
 
+def swings(channel: np.ndarray) -> list[tuple[int, int]]:
+    """The swings [lo, hi) of one contact channel [N]: runs of at least SWING_MIN frames
+    with it at most CONTACT_ON, each between two frames with it above."""
+    on = np.asarray(channel, dtype=np.float64) > CONTACT_ON
+    return [(lo, hi) for lo, hi in runs(~on) if lo > 0 and hi < len(on) and hi - lo >= SWING_MIN]
+
+
 def contacts(channels: np.ndarray, joints: np.ndarray, floor: float, contact_height) -> np.ndarray:
     """Contact [N, 4] (1.0 or the channel) of the 4 foot joints (step 1): the raw contact
     ``channels`` [N, 4], raised to 1 where the joint of ``joints`` [N, 22, 3] is less than
-    ``contact_height`` [4] above ``floor``."""
+    ``contact_height`` [4] above ``floor``, except in the channel's swings (``swings``)."""
     channels = np.asarray(channels, dtype=np.float64)
     heights = np.asarray(joints, dtype=np.float64)[:, list(FOOT_CONTACT_JOINTS), 1] - floor
-    return np.where(heights < np.asarray(contact_height, dtype=np.float64), 1.0, channels)
+    low = heights < np.asarray(contact_height, dtype=np.float64)
+    for c in range(channels.shape[1]):
+        for lo, hi in swings(channels[:, c]):
+            low[lo:hi, c] = False
+    return np.where(low, 1.0, channels)
+
+
+def lift_swings(joints: np.ndarray, channels: np.ndarray, given: np.ndarray, lengths: np.ndarray,
+                floor: float) -> np.ndarray:
+    """Joints [N, 22, 3] with each foot raised in its swings (step 6): at frame t of a
+    swing lo..hi of the ball's channel (``swings``; none holding a given frame) the ball
+    and the ankle go up by what the ball lacks of ``floor + SWING_CLEARANCE sin(pi u)``,
+    ``u = (t - lo + 1) / (hi - lo + 1)``, by the leg IK of step 5. ``channels`` [N, 4]
+    the raw contact channels, ``lengths`` [N, 22] the bone lengths."""
+    out = np.array(joints, dtype=np.float64, copy=True)
+    channels = np.asarray(channels, dtype=np.float64)
+    given = np.asarray(given, dtype=bool)
+    for hip, knee, ankle, foot, _, cf in LEGS:
+        for lo, hi in swings(channels[:, cf]):
+            if given[lo:hi].any():
+                continue
+            for t in range(lo, hi):
+                u = (t - lo + 1) / (hi - lo + 1)
+                d = floor + SWING_CLEARANCE * np.sin(np.pi * u) - out[t, foot, 1]
+                if d <= 0.0:
+                    continue
+                ta = out[t, ankle] + [0.0, d, 0.0]
+                tf = out[t, foot] + [0.0, d, 0.0]
+                k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
+                out[t, foot] = aim_foot(a, tf, out[t, foot] - out[t, ankle], lengths[t, foot])
+                out[t, knee], out[t, ankle] = k, a
+    return out
 
 
 def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, lengths: np.ndarray) -> np.ndarray:

@@ -9,7 +9,8 @@ order (docs/contract.md section 7).
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
-   joint within the bundle's contact height of the floor (``foot_lock``);
+   joint within the bundle's contact height of the floor outside the channels' swings
+   (``foot_lock``); then each foot raised in its swings to clear the floor;
 4. ``pmg.floor``: the body lifted where a foot is below the floor, and a foot still
    below it next to a given frame (where the lift fades out) raised by leg IK;
 5. given frames are set to the given poses exactly (the stages above reproduce them to
@@ -60,6 +61,7 @@ def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray
         if foot_lock:
             contact = footlock.contacts(raw[lo:hi, PMG_CONTACT], p, level, contact_height)
             p = footlock.lock_feet(p, contact, given[lo:hi], lengths[lo:hi])
+            p = footlock.lift_swings(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi], level)
         out[lo:hi] = floor.plant(floor.lift(p, given[lo:hi], level), given[lo:hi], level, lengths[lo:hi])
     out[given] = decoded[given]
     return out, offsets

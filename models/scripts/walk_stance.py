@@ -13,7 +13,11 @@ generation (the bundle's defaults), then:
 - before the foot lock (``foot_lock=False``): over each ankle's contact spans (contact
   channel > 0.5, at least MIN_SPAN frames), the ankle's XZ travel along the root's as a
   share of the root's (``stance_share``). 0: the foot stays where it was planted while the
-  body passes over it; 1: it slides along with the body.
+  body passes over it; 1: it slides along with the body. And the highest point of the ball
+  of the foot in each swing of its contact channel (``pmg.footlock.swings``), the median
+  over the prompt's swings (``swing_peak_m``);
+- with ``--real-prefix TEXT``, the same swing peaks of the data's clips whose first
+  caption starts with TEXT (their own contact channels), to compare with.
 
 A share far above 0 says the model's legs step short of the pace its root goes: the foot
 lock then either drags the foot or, out of the leg's reach, lets it go (docs/default-model.md,
@@ -33,6 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pmg import evaluate as E  # noqa: E402
+from pmg import footlock  # noqa: E402
 from pmg import output as O  # noqa: E402
 from pmg.decode import runs  # noqa: E402
 from pmg.motion import PMG_CONTACT  # noqa: E402
@@ -60,6 +65,29 @@ def stance_share(joints: np.ndarray, contact: np.ndarray) -> float:
     return foot_m / root_m if root_m > 0 else float("nan")
 
 
+def swing_peaks(joints: np.ndarray, channels: np.ndarray) -> list[float]:
+    """The ball of the foot's highest y in each swing of its contact channel (joints
+    [N, 22, 3], channels [N, 4] the raw contact channels)."""
+    return [float(np.asarray(joints)[lo:hi, j, 1].max())
+            for j, col in ((10, 1), (11, 3)) for lo, hi in footlock.swings(np.asarray(channels)[:, col])]
+
+
+def real_swing_peaks(root: str, prefix: str) -> list[float]:
+    """swing_peaks of every clip of ``root`` (pmg.data layout) whose first caption starts
+    with ``prefix``: its joints and its features' contact channels."""
+    from pmg.data import load_features, read_captions
+
+    out = []
+    for txt in sorted((Path(root) / "texts").glob("*.txt")):
+        if not read_captions(txt)[0].text.startswith(prefix):
+            continue
+        feats = load_features(Path(root) / "new_joint_vecs" / f"{txt.stem}.npy")
+        joints = np.load(Path(root) / "new_joints" / f"{txt.stem}.npy")
+        n = min(len(feats), len(joints))
+        out += swing_peaks(joints[:n], feats[:n, -4:])
+    return out
+
+
 def measure(raw: np.ndarray, contact_height) -> dict:
     """The figures of one text-only generation's raw features [N, 267]."""
     raw = np.asarray(raw, dtype=np.float64)
@@ -69,7 +97,8 @@ def measure(raw: np.ndarray, contact_height) -> dict:
     return {"travel_m": float(np.linalg.norm(out[-1, 0, [0, 2]] - out[0, 0, [0, 2]])),
             "slide_m_s": E.planted_foot_slide([out])["speed"],
             "root_acc": E.root_acceleration([out]), "joint_acc": E.joint_acceleration([out]),
-            "stance_share": stance_share(unlocked, raw[:, PMG_CONTACT])}
+            "stance_share": stance_share(unlocked, raw[:, PMG_CONTACT]),
+            "swing_peaks_m": swing_peaks(unlocked, raw[:, PMG_CONTACT])}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -81,6 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--frames", type=int, default=120)
     p.add_argument("--variant", help="a Python file run first (patches the output stages)")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--real-prefix", help="also the swing peaks of --data's clips whose caption starts so")
     p.add_argument("--json")
     a = p.parse_args(argv)
     if not a.prompt and not a.data:
@@ -105,13 +135,28 @@ def main(argv: list[str] | None = None) -> int:
                                   guidance=float(d["guidance"]), generator=torch.Generator().manual_seed(s))
             rows.append({"prompt": text, "seed": s, **measure(res.raw, b.contact_height)})
     keys = ("travel_m", "slide_m_s", "root_acc", "joint_acc", "stance_share")
-    print("| prompt | travel (m) | slide (m/s) | root acc. (m/s^2) | all-joint acc. (m/s^2) | stance share |")
-    print("|---|---|---|---|---|---|")
+    print("| prompt | travel (m) | slide (m/s) | root acc. (m/s^2) | all-joint acc. (m/s^2) | stance share "
+          "| swing peak (m, median) | swings |")
+    print("|---|---|---|---|---|---|---|---|")
     for text in prompts:
         mine = [r for r in rows if r["prompt"] == text]
-        print(f"| {text} | " + " | ".join(f"{np.nanmean([r[k] for r in mine]):.3f}" for k in keys) + " |")
+        peaks = [x for r in mine for x in r["swing_peaks_m"]]
+        peak = f"{np.median(peaks):.3f}" if peaks else "-"
+        print(f"| {text} | " + " | ".join(f"{np.nanmean([r[k] for r in mine]):.3f}" for k in keys)
+              + f" | {peak} | {len(peaks)} |")
+    out = {"bundle": a.bundle, "frames": a.frames, "rows": rows}
+    if a.real_prefix is not None:
+        if not a.data:
+            p.error("--real-prefix needs --data")
+        real = real_swing_peaks(a.data, a.real_prefix)
+        out["real_swing_peaks_m"] = real
+        if real:
+            print(f"real clips of {a.data} captioned '{a.real_prefix}...': {len(real)} swings, ball peak median "
+                  f"{np.median(real):.3f} m, 10th percentile {np.percentile(real, 10):.3f} m")
+        else:
+            print(f"real clips of {a.data} captioned '{a.real_prefix}...': no swing")
     if a.json:
-        Path(a.json).write_text(json.dumps({"bundle": a.bundle, "frames": a.frames, "rows": rows}, indent=1))
+        Path(a.json).write_text(json.dumps(out, indent=1))
     return 0
 
 

@@ -441,26 +441,32 @@ def test_walk_stance_share_tells_a_planted_foot_from_one_that_slides_with_the_bo
     assert np.isnan(W.stance_share(body, flicker))
 
 
-def test_walk_stance_runs_on_the_tiny_bundle_and_measures_a_variant(tmp_path, capsys):
+def test_walk_stance_runs_on_the_tiny_bundle_and_measures_a_variant(synth, tmp_path, capsys):
     """The script end to end: one row per prompt and seed; a variant without the foot lock
     changes the returned motion's slide but not the stance share, which is measured before
-    the lock."""
+    the lock; --real-prefix gives the data's swing peaks (every clip for the empty prefix,
+    their count that of swing_peaks over them)."""
     import pmg.footlock
 
     W = load_script("walk_stance")
     real = pmg.footlock.lock_feet
     args = ["--bundle", str(TINY), "--prompt", "a person walks forward", "--frames", "40", "--seeds", "2",
             "--threads", "1"]
-    assert W.main([*args, "--json", str(tmp_path / "a.json")]) == 0
+    assert W.main([*args, "--data", str(synth), "--real-prefix", "", "--json", str(tmp_path / "a.json")]) == 0
     variant = tmp_path / "nolock.py"
     variant.write_text("import pmg.footlock as L\nL.lock_feet = lambda p, contact, given, lengths: p\n")
     try:
         assert W.main([*args, "--variant", str(variant), "--json", str(tmp_path / "b.json")]) == 0
     finally:
         pmg.footlock.lock_feet = real
+    real = json.loads((tmp_path / "a.json").read_text())["real_swing_peaks_m"]
+    assert real == W.real_swing_peaks(synth, "") and len(real) > 0
     a, b = (json.loads((tmp_path / f"{x}.json").read_text())["rows"] for x in "ab")
     assert [(r["prompt"], r["seed"]) for r in a] == [("a person walks forward", 0), ("a person walks forward", 1)]
-    assert all(set(r) >= {"travel_m", "slide_m_s", "root_acc", "joint_acc", "stance_share"} for r in a)
+    assert all(set(r) >= {"travel_m", "slide_m_s", "root_acc", "joint_acc", "stance_share", "swing_peaks_m"}
+               for r in a)
     assert [r["stance_share"] for r in a] == [r["stance_share"] for r in b]
     assert [r["slide_m_s"] for r in a] != [r["slide_m_s"] for r in b]
     assert "| a person walks forward |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        W.main([*args, "--real-prefix", "a person"])  # no --data to take the clips from

@@ -224,6 +224,61 @@ def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
     np.testing.assert_array_equal(out[:, 11], joints[:, 11])  # 6 cm up, channel 0.7: free
 
 
+def test_a_swing_the_channel_shows_is_not_contact_however_low_the_foot():
+    """The height rule does not bridge a swing of the channel (at least SWING_MIN frames
+    off, between two frames on): the model's feet swing low, and bridged, two steps and
+    the swing between them became one long contact run that the reach rule cut."""
+    assert footlock.SWING_MIN == 3
+    h = (0.12, 0.05, 0.12, 0.05)
+    n = 20
+    joints = np.repeat(_pose()[None], n, axis=0)
+    joints[:, [7, 8, 10, 11], 1] = 0.02  # every foot joint 2 cm above the floor throughout
+    ch = np.zeros((n, 4))
+    ch[:, 1] = 1.0
+    ch[6:10, 1] = 0.1  # a swing of 4 frames
+    ch[13:15, 1] = 0.2  # 2 frames off: too short for a swing
+    ch[:3, 3] = 0.0  # the right ball: off at the start (no contact before it), then on
+    ch[3:, 3] = 1.0
+    assert footlock.swings(ch[:, 1]) == [(6, 10)] and footlock.swings(ch[:, 3]) == []
+    c = footlock.contacts(ch, joints, 0.0, h)
+    np.testing.assert_array_equal(c[6:10, 1], 0.1)
+    np.testing.assert_array_equal(c[13:15, 1], 1.0)
+    np.testing.assert_array_equal(c[:, 3], 1.0)
+    np.testing.assert_array_equal(c[:, [0, 2]], 1.0)  # the ankles' channels are 0 throughout: no swing
+
+
+def test_a_foot_in_its_swing_clears_the_floor_and_nothing_else_moves():
+    """lift_swings: in a swing of the ball's channel the ball stands at least SWING_CLEARANCE
+    sin(pi u) above the floor, raised with its ankle by leg IK (bones rigid); frames outside
+    the swing, the other foot, a foot already that high and a swing holding a given frame
+    do not move."""
+    n = 24
+    level = -0.05
+    pose = _pose()
+    pose[:, 1] += level - pose[[10, 11], 1].min() + 0.01  # the lower ball 1 cm above the floor
+    joints = np.repeat(pose[None], n, axis=0)
+    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+    ch = np.ones((n, 4))
+    ch[4:12, 1] = 0.0  # the left ball swings over frames 4..11
+    ch[15:19, 3] = 0.0  # the right ball over 15..18, which holds a given frame
+    given = np.zeros(n, bool)
+    given[16] = True
+    out = footlock.lift_swings(joints, ch, given, lens, level)
+    u = (np.arange(4, 12) - 4 + 1) / 9
+    want = level + footlock.SWING_CLEARANCE * np.sin(np.pi * u)
+    lifted = joints[4:12, 10, 1] < want
+    assert lifted.all()
+    np.testing.assert_allclose(out[4:12, 10, 1], want, atol=1e-6)
+    assert (out[4:12, 7, 1] > joints[4:12, 7, 1] + 0.01).all()  # the ankle went up with it
+    np.testing.assert_allclose(bone_lengths(out)[:, 1:], lens[:, 1:], atol=1e-9)
+    outside = np.r_[0:4, 12:n]
+    np.testing.assert_array_equal(out[outside], joints[outside])
+    np.testing.assert_array_equal(out[:, [2, 5, 8, 11]], joints[:, [2, 5, 8, 11]])  # the right leg
+    high = joints.copy()
+    high[:, :, 1] += 1.0  # every foot far above the floor: nothing to lift
+    np.testing.assert_array_equal(footlock.lift_swings(high, ch, given, lens, level), high)
+
+
 def test_a_span_with_several_given_frames_runs_from_one_to_the_next():
     n = 12
     p = np.zeros((n, 3))

@@ -8,7 +8,8 @@
 //! contact spans are the runs of frames in contact ([`contacts`]: the channel is >
 //! [`CONTACT_ON`], or the joint is within the bundle's contact height of the floor, the
 //! rule that labels the given frames' contacts; the channel alone left feet that skim
-//! the floor unlocked, most of the slide on clips the model never saw); each span
+//! the floor unlocked, most of the slide on clips the model never saw), except in the
+//! channel's [`swings`]; each span
 //! pins the joint's XZ at its mean over the span, or, when the span holds given
 //! frames, at their positions (so a keyframe never moves): held before the first and
 //! after the last, linear from one to the next. A pin the leg cannot reach from the
@@ -30,7 +31,8 @@
 //! the hip fixed and thigh and shin lengths kept, the knee in the plane of hip, target
 //! and the old knee; the foot bone points at its target with its length kept. Heights
 //! are left as they are, bones stay rigid, and frames where
-//! neither joint of a foot is pinned are not touched. The request field `foot_lock`
+//! neither joint of a foot is pinned are not touched. Last, [`lift_swings`] raises each
+//! foot in its swings so that the ball clears the floor. The request field `foot_lock`
 //! (default true) turns this stage off.
 
 use crate::decode::{runs, Joints};
@@ -44,6 +46,12 @@ pub const BLEND: usize = 3;
 pub const BRIDGE: usize = 8;
 /// A contact channel above this is contact.
 pub const CONTACT_ON: f64 = 0.5;
+/// A run of at least this many frames with a contact channel off, between two frames
+/// with it on, is a swing: the foot is in the air whatever its height ([`swings`]).
+pub const SWING_MIN: usize = 3;
+/// In a swing the ball of the foot clears the floor by at least `SWING_CLEARANCE
+/// sin(pi u)` metres, u the share of the swing gone ([`lift_swings`]).
+pub const SWING_CLEARANCE: f64 = 0.08;
 /// An ankle target is kept within this share of thigh + shin.
 pub const REACH: f64 = 1.0 - 1e-6;
 /// Per leg: hip, knee, ankle, foot, and the contact columns (of the 4) of ankle and foot.
@@ -228,28 +236,86 @@ pub fn aim_foot(ankle: [f64; 3], target: [f64; 3], fallback: [f64; 3], length: f
     add(ankle, scale(f, length / norm(f)))
 }
 
+/// The swings `[lo, hi)` of one contact channel (`pmg.footlock.swings`): runs of at
+/// least [`SWING_MIN`] frames with it at most [`CONTACT_ON`], each between two frames
+/// with it above.
+pub fn swings(channel: &[f64]) -> Vec<(usize, usize)> {
+    let off: Vec<bool> = channel.iter().map(|&c| c <= CONTACT_ON).collect();
+    runs(&off)
+        .into_iter()
+        .filter(|&(lo, hi)| lo > 0 && hi < channel.len() && hi - lo >= SWING_MIN)
+        .collect()
+}
+
 /// Contact of the 4 foot joints per frame (1.0 or the channel): the raw contact
 /// `channels`, raised to 1 where the joint of `joints` is less than `contact_height`
-/// above `floor` (`pmg.footlock.contacts`).
+/// above `floor`, except in the channel's [`swings`] (`pmg.footlock.contacts`): the
+/// model's feet swing low, and the height rule made two steps and the swing between
+/// them one contact run, which the reach rule then cut.
 pub fn contacts(
     channels: &[[f64; 4]],
     joints: &[Joints],
     floor: f64,
     contact_height: &[f32; 4],
 ) -> Vec<[f64; 4]> {
+    let mut low: Vec<[bool; 4]> = joints
+        .iter()
+        .map(|p| {
+            std::array::from_fn(|i| p[CONTACT_JOINTS[i]][1] - floor < contact_height[i] as f64)
+        })
+        .collect();
+    for i in 0..4 {
+        let channel: Vec<f64> = channels.iter().map(|c| c[i]).collect();
+        for (lo, hi) in swings(&channel) {
+            for l in &mut low[lo..hi] {
+                l[i] = false;
+            }
+        }
+    }
     channels
         .iter()
-        .zip(joints)
-        .map(|(c, p)| {
-            std::array::from_fn(|i| {
-                if p[CONTACT_JOINTS[i]][1] - floor < contact_height[i] as f64 {
-                    1.0
-                } else {
-                    c[i]
-                }
-            })
-        })
+        .zip(&low)
+        .map(|(c, l)| std::array::from_fn(|i| if l[i] { 1.0 } else { c[i] }))
         .collect()
+}
+
+/// Joints with each foot raised in its swings (`pmg.footlock.lift_swings`): at frame t
+/// of a swing lo..hi of the ball's channel ([`swings`]; none holding a given frame) the
+/// ball and the ankle go up by what the ball lacks of `floor + SWING_CLEARANCE sin(pi
+/// u)`, `u = (t - lo + 1) / (hi - lo + 1)`, by the leg IK of the lock. In the swings of
+/// text-only walks the balls of the model's feet peak at 1.9 to 8.1 cm (median per
+/// prompt), the real Bandai walks' at 9.6: low, a swing reads as a shuffle.
+/// `channels[t]`: the raw contact channels.
+pub fn lift_swings(
+    joints: &mut [Joints],
+    channels: &[[f64; 4]],
+    given: &[bool],
+    lengths: &[Lengths],
+    floor: f64,
+) {
+    for (hip, knee, ankle, foot, _, cf) in LEGS {
+        let channel: Vec<f64> = channels.iter().map(|c| c[cf]).collect();
+        for (lo, hi) in swings(&channel) {
+            if given[lo..hi].iter().any(|&g| g) {
+                continue;
+            }
+            for t in lo..hi {
+                let u = (t - lo + 1) as f64 / (hi - lo + 1) as f64;
+                let p = &mut joints[t];
+                let d = floor + SWING_CLEARANCE * (std::f64::consts::PI * u).sin() - p[foot][1];
+                if d <= 0.0 {
+                    continue;
+                }
+                let ta = add(p[ankle], [0.0, d, 0.0]);
+                let tf = add(p[foot], [0.0, d, 0.0]);
+                let l = &lengths[t];
+                let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
+                p[foot] = aim_foot(a, tf, sub(p[foot], p[ankle]), l[foot]);
+                p[knee] = k;
+                p[ankle] = a;
+            }
+        }
+    }
 }
 
 /// Joints with the feet locked (module doc). `contact[t]`: the 4 contacts of frame t
@@ -299,6 +365,7 @@ pub fn lock_feet(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::motion::JOINTS;
     use crate::skeleton::tests::rigid_pose;
     use crate::skeleton::{
         bone_lengths, forward_kinematics, inverse_kinematics, pose_bone_lengths, PARENTS,
@@ -466,6 +533,94 @@ mod tests {
         // no contact anywhere: nothing moves
         let none = lock_feet(&joints, &vec![[0.0; 4]; n], &given, &lens);
         assert_eq!(none, joints);
+    }
+
+    #[test]
+    fn a_swing_the_channel_shows_is_not_contact_however_low_the_foot() {
+        let h = [0.12f32, 0.05, 0.12, 0.05];
+        let n = 20;
+        let mut p = bent_pose([0.0, 0.95, 0.0]);
+        for j in [7usize, 8, 10, 11] {
+            p[j][1] = 0.02; // every foot joint 2 cm above the floor throughout
+        }
+        let joints = vec![p; n];
+        let mut ch = vec![[0.0, 1.0, 0.0, 1.0]; n];
+        for c in &mut ch[6..10] {
+            c[1] = 0.1; // a swing of 4 frames
+        }
+        for c in &mut ch[13..15] {
+            c[1] = 0.2; // 2 frames off: too short for a swing
+        }
+        for c in &mut ch[..3] {
+            c[3] = 0.0; // the right ball: off at the start (no contact before it)
+        }
+        let column = |i: usize| ch.iter().map(|c| c[i]).collect::<Vec<_>>();
+        assert_eq!(swings(&column(1)), vec![(6, 10)]);
+        assert!(swings(&column(3)).is_empty());
+        assert!(swings(&column(0)).is_empty()); // off throughout: no contact on either side
+        let c = contacts(&ch, &joints, 0.0, &h);
+        for (t, ct) in c.iter().enumerate() {
+            let ball = if (6..10).contains(&t) { 0.1 } else { 1.0 };
+            assert_eq!(*ct, [1.0, ball, 1.0, 1.0], "frame {t}");
+        }
+    }
+
+    #[test]
+    fn a_foot_in_its_swing_clears_the_floor_and_nothing_else_moves() {
+        let n = 24;
+        let level = -0.05;
+        let mut pose = bent_pose([0.0, 0.95, 0.0]);
+        let lift = level + 0.01 - pose[10][1]; // the left ball 1 cm above the floor
+        for q in pose.iter_mut() {
+            q[1] += lift;
+        }
+        let joints = vec![pose; n];
+        let lens = vec![pose_bone_lengths(&pose); n];
+        let mut ch = vec![[1.0; 4]; n];
+        for c in &mut ch[4..12] {
+            c[1] = 0.0; // the left ball swings over frames 4..11
+        }
+        for c in &mut ch[15..19] {
+            c[3] = 0.0; // the right ball over 15..18, which holds a given frame
+        }
+        let mut given = vec![false; n];
+        given[16] = true;
+        let mut out = joints.clone();
+        lift_swings(&mut out, &ch, &given, &lens, level);
+        for t in 4..12 {
+            let u = (t - 3) as f64 / 9.0;
+            let want = level + SWING_CLEARANCE * (std::f64::consts::PI * u).sin();
+            assert!(joints[t][10][1] < want, "frame {t}");
+            assert!(
+                (out[t][10][1] - want).abs() < 1e-6,
+                "frame {t}: {}",
+                out[t][10][1]
+            );
+            assert!(
+                out[t][7][1] > joints[t][7][1] + 0.01,
+                "frame {t}: the ankle goes up too"
+            );
+            let got = pose_bone_lengths(&out[t]);
+            for j in 1..JOINTS {
+                assert!((got[j] - lens[t][j]).abs() < 1e-9, "frame {t}, bone {j}");
+            }
+        }
+        for t in (0..4).chain(12..n) {
+            assert_eq!(out[t], joints[t], "frame {t}");
+        }
+        for t in 0..n {
+            for j in [2usize, 5, 8, 11] {
+                assert_eq!(out[t][j], joints[t][j], "the right leg, frame {t}");
+            }
+        }
+        // every foot far above the floor: nothing to lift
+        let high: Vec<Joints> = joints
+            .iter()
+            .map(|p| p.map(|q| [q[0], q[1] + 1.0, q[2]]))
+            .collect();
+        let mut same = high.clone();
+        lift_swings(&mut same, &ch, &given, &lens, level);
+        assert_eq!(same, high);
     }
 
     #[test]

@@ -10,8 +10,9 @@
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
 //! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
-//!    channels, or a foot joint within the bundle's contact height of the floor (the
-//!    request's `foot_lock`), on the bone lengths of those offsets;
+//!    channels, or a foot joint within the bundle's contact height of the floor outside
+//!    the channels' swings (the request's `foot_lock`), on the bone lengths of those
+//!    offsets; then each foot raised in its swings to clear the floor;
 //! 4. [`floor`](crate::floor): the body lifted where a foot is below the floor, and a
 //!    foot still below it next to a given frame (where the lift fades) raised by leg IK;
 //! 5. given frames set to the given poses exactly (the stages above reproduce them to
@@ -94,7 +95,16 @@ fn canonical(
                 })
                 .collect();
             let contact = footlock::contacts(&channels, &rigid, level, contact_height);
-            footlock::lock_feet(&rigid, &contact, &given[lo..hi], &lengths[lo..hi])
+            let mut locked =
+                footlock::lock_feet(&rigid, &contact, &given[lo..hi], &lengths[lo..hi]);
+            footlock::lift_swings(
+                &mut locked,
+                &channels,
+                &given[lo..hi],
+                &lengths[lo..hi],
+                level,
+            );
+            locked
         } else {
             rigid
         };
