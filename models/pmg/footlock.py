@@ -77,8 +77,9 @@ from 7.5 / 3.9 / 6.2 / 7.1 to 5.5 / 3.7 / 5.0 / 5.7 m/s^2. On stored samples
 4.25), their joint error at 2 / 4 given frames from 15.37 / 8.29 to 15.07 / 7.92 cm; the
 CMU windows' slide (4 placements) from 0.087-0.102 to 0.065-0.074 m/s (real 0.072), their
 joint error unchanged to 0.02 cm; clip 012314 (20 placements) unchanged.
-The swing rule alone, without the lift, took the Bandai slide to 0.298 m/s: pmg-eval
-counts a ball under 5 cm as planted, and the low swings were then counted as sliding.
+The swing rule alone, without the lift (and with swings from 2 frames), took the Bandai
+slide to 0.298 m/s: pmg-eval counts a ball under 5 cm as planted, and the low swings
+were then counted as sliding.
 
 Bones stay rigid and frames with w = 0 for both joints of a foot are not touched. The
 Rust service does the same (server/src/footlock.rs).
