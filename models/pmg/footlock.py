@@ -215,6 +215,17 @@ def aim_foot(ankle: np.ndarray, target: np.ndarray, fallback: np.ndarray, length
     return ankle + f / np.linalg.norm(f) * length
 
 
+def place_leg(p: np.ndarray, leg: tuple, ankle_target: np.ndarray, foot_target: np.ndarray,
+              lengths: np.ndarray) -> None:
+    """One frame's leg (``leg`` a row of LEGS) put on its targets, in place on the pose
+    ``p`` [22, 3] (step 5): the ankle by two-bone IK with the hip fixed, then the foot bone
+    aimed at ``foot_target``; ``lengths`` [22] the frame's bone lengths."""
+    hip, knee, ankle, foot = leg[:4]
+    k, a = two_bone_ik(p[hip], p[knee], ankle_target, lengths[knee], lengths[ankle])
+    p[foot] = aim_foot(a, foot_target, p[foot] - p[ankle], lengths[foot])
+    p[knee], p[ankle] = k, a
+
+
 def swings(channel: np.ndarray) -> list[tuple[int, int]]:
     """The swings [lo, hi) of one contact channel [N]: runs of at least SWING_MIN frames
     with it at most CONTACT_ON, each between two frames with it above."""
@@ -245,20 +256,17 @@ def lift_swings(joints: np.ndarray, channels: np.ndarray, given: np.ndarray, len
     out = np.array(joints, dtype=np.float64, copy=True)
     channels = np.asarray(channels, dtype=np.float64)
     given = np.asarray(given, dtype=bool)
-    for hip, knee, ankle, foot, _, cf in LEGS:
+    for leg in LEGS:
+        ankle, foot, cf = leg[2], leg[3], leg[5]
         for lo, hi in swings(channels[:, cf]):
             if given[lo:hi].any():
                 continue
             for t in range(lo, hi):
                 u = (t - lo + 1) / (hi - lo + 1)
                 d = floor + SWING_CLEARANCE * np.sin(np.pi * u) - out[t, foot, 1]
-                if d <= 0.0:
-                    continue
-                ta = out[t, ankle] + [0.0, d, 0.0]
-                tf = out[t, foot] + [0.0, d, 0.0]
-                k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
-                out[t, foot] = aim_foot(a, tf, out[t, foot] - out[t, ankle], lengths[t, foot])
-                out[t, knee], out[t, ankle] = k, a
+                if d > 0.0:
+                    up = np.array([0.0, d, 0.0])
+                    place_leg(out[t], leg, out[t, ankle] + up, out[t, foot] + up, lengths[t])
     return out
 
 
@@ -269,7 +277,8 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
     contact = np.asarray(contact, dtype=np.float64)
     given = np.asarray(given, dtype=bool)
     lengths = np.asarray(lengths, dtype=np.float64)
-    for hip, knee, ankle, foot, ca, cf in LEGS:
+    for row in LEGS:
+        hip, knee, ankle, foot, ca, cf = row
         leg = lengths[:, knee] + lengths[:, ankle]
         wf, df = lock_targets(out[:, foot], contact[:, cf], given, out[:, hip], leg + lengths[:, foot])
         carried = out[:, ankle].copy()  # the ankle where the ball's lock carries it (step 4)
@@ -280,7 +289,5 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
             tf = out[t, foot].copy()
             ta[[0, 2]] += df[t] + da[t]
             tf[[0, 2]] += df[t] + (1.0 - wf[t]) * da[t]
-            k, a = two_bone_ik(out[t, hip], out[t, knee], ta, lengths[t, knee], lengths[t, ankle])
-            out[t, foot] = aim_foot(a, tf, out[t, foot] - out[t, ankle], lengths[t, foot])
-            out[t, knee], out[t, ankle] = k, a
+            place_leg(out[t], row, ta, tf, lengths[t])
     return out

@@ -40,11 +40,10 @@ from pmg import evaluate as E  # noqa: E402
 from pmg import footlock  # noqa: E402
 from pmg import output as O  # noqa: E402
 from pmg.decode import runs  # noqa: E402
-from pmg.motion import PMG_CONTACT  # noqa: E402
+from pmg.motion import HML_GROUPS, PMG_CONTACT  # noqa: E402
 
 #: Contact spans shorter than this (frames) are a flicker of the channel, not a stance.
 MIN_SPAN = 4
-ANKLES = ((7, 0), (8, 2))  # (joint, contact column) per leg
 
 
 def stance_share(joints: np.ndarray, contact: np.ndarray) -> float:
@@ -52,8 +51,8 @@ def stance_share(joints: np.ndarray, contact: np.ndarray) -> float:
     root's travel there (NaN when no span is long enough or the root does not move).
     ``joints`` [N, 22, 3] before the foot lock, ``contact`` [N, 4] the raw channels."""
     root_m = foot_m = 0.0
-    for j, col in ANKLES:
-        for lo, hi in runs(np.asarray(contact)[:, col] > 0.5):
+    for _, _, j, _, col, _ in footlock.LEGS:  # the ankles and their contact columns
+        for lo, hi in runs(np.asarray(contact)[:, col] > footlock.CONTACT_ON):
             if hi - lo < MIN_SPAN:
                 continue
             r = joints[hi - 1, 0, [0, 2]] - joints[lo, 0, [0, 2]]
@@ -69,7 +68,7 @@ def swing_peaks(joints: np.ndarray, channels: np.ndarray) -> list[float]:
     """The ball of the foot's highest y in each swing of its contact channel (joints
     [N, 22, 3], channels [N, 4] the raw contact channels)."""
     return [float(np.asarray(joints)[lo:hi, j, 1].max())
-            for j, col in ((10, 1), (11, 3)) for lo, hi in footlock.swings(np.asarray(channels)[:, col])]
+            for _, _, _, j, _, col in footlock.LEGS for lo, hi in footlock.swings(np.asarray(channels)[:, col])]
 
 
 def real_swing_peaks(root: str, prefix: str) -> list[float]:
@@ -84,7 +83,7 @@ def real_swing_peaks(root: str, prefix: str) -> list[float]:
         feats = load_features(Path(root) / "new_joint_vecs" / f"{txt.stem}.npy")
         joints = np.load(Path(root) / "new_joints" / f"{txt.stem}.npy")
         n = min(len(feats), len(joints))
-        out += swing_peaks(joints[:n], feats[:n, -4:])
+        out += swing_peaks(joints[:n], feats[:n, HML_GROUPS["foot_contact"]])
     return out
 
 
@@ -94,7 +93,7 @@ def measure(raw: np.ndarray, contact_height) -> dict:
     given = np.zeros(len(raw), dtype=bool)
     out = O.canonical_joints(raw, given, contact_height=contact_height).astype(np.float32)
     unlocked = O.canonical_joints(raw, given, foot_lock=False, contact_height=contact_height)
-    return {"travel_m": float(np.linalg.norm(out[-1, 0, [0, 2]] - out[0, 0, [0, 2]])),
+    return {"travel_m": E.root_travel(out),
             "slide_m_s": E.planted_foot_slide([out])["speed"],
             "root_acc": E.root_acceleration([out]), "joint_acc": E.joint_acceleration([out]),
             "stance_share": stance_share(unlocked, raw[:, PMG_CONTACT]),

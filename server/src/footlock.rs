@@ -236,6 +236,23 @@ pub fn aim_foot(ankle: [f64; 3], target: [f64; 3], fallback: [f64; 3], length: f
     add(ankle, scale(f, length / norm(f)))
 }
 
+/// One frame's leg (`leg` a row of [`LEGS`]) put on its targets, in place on the pose
+/// `p`: the ankle by [`two_bone_ik`] with the hip fixed, then the foot bone aimed at
+/// `foot_target` ([`aim_foot`]); `l` the frame's bone lengths.
+pub fn place_leg(
+    p: &mut Joints,
+    leg: (usize, usize, usize, usize, usize, usize),
+    ankle_target: [f64; 3],
+    foot_target: [f64; 3],
+    l: &Lengths,
+) {
+    let (hip, knee, ankle, foot, _, _) = leg;
+    let (k, a) = two_bone_ik(p[hip], p[knee], ankle_target, l[knee], l[ankle]);
+    p[foot] = aim_foot(a, foot_target, sub(p[foot], p[ankle]), l[foot]);
+    p[knee] = k;
+    p[ankle] = a;
+}
+
 /// The swings `[lo, hi)` of one contact channel (`pmg.footlock.swings`): runs of at
 /// least [`SWING_MIN`] frames with it at most [`CONTACT_ON`], each between two frames
 /// with it above.
@@ -293,7 +310,8 @@ pub fn lift_swings(
     lengths: &[Lengths],
     floor: f64,
 ) {
-    for (hip, knee, ankle, foot, _, cf) in LEGS {
+    for leg in LEGS {
+        let (_, _, ankle, foot, _, cf) = leg;
         let channel: Vec<f64> = channels.iter().map(|c| c[cf]).collect();
         for (lo, hi) in swings(&channel) {
             if given[lo..hi].iter().any(|&g| g) {
@@ -303,16 +321,11 @@ pub fn lift_swings(
                 let u = (t - lo + 1) as f64 / (hi - lo + 1) as f64;
                 let p = &mut joints[t];
                 let d = floor + SWING_CLEARANCE * (std::f64::consts::PI * u).sin() - p[foot][1];
-                if d <= 0.0 {
-                    continue;
+                if d > 0.0 {
+                    let up = [0.0, d, 0.0];
+                    let (ta, tf) = (add(p[ankle], up), add(p[foot], up));
+                    place_leg(p, leg, ta, tf, &lengths[t]);
                 }
-                let ta = add(p[ankle], [0.0, d, 0.0]);
-                let tf = add(p[foot], [0.0, d, 0.0]);
-                let l = &lengths[t];
-                let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
-                p[foot] = aim_foot(a, tf, sub(p[foot], p[ankle]), l[foot]);
-                p[knee] = k;
-                p[ankle] = a;
             }
         }
     }
@@ -328,7 +341,8 @@ pub fn lock_feet(
     lengths: &[Lengths],
 ) -> Vec<Joints> {
     let mut out = joints.to_vec();
-    for (hip, knee, ankle, foot, ca, cf) in LEGS {
+    for row in LEGS {
+        let (hip, knee, ankle, foot, ca, cf) = row;
         let track = |j: usize, out: &[Joints]| out.iter().map(|p| p[j]).collect::<Vec<_>>();
         let channel = |c: usize| contact.iter().map(|k| k[c]).collect::<Vec<_>>();
         let hips = track(hip, &out);
@@ -352,11 +366,7 @@ pub fn lock_feet(
                 ta[c] += df[t][i] + da[t][i];
                 tf[c] += df[t][i] + (1.0 - wf[t]) * da[t][i];
             }
-            let l = &lengths[t];
-            let (k, a) = two_bone_ik(p[hip], p[knee], ta, l[knee], l[ankle]);
-            p[foot] = aim_foot(a, tf, sub(p[foot], p[ankle]), l[foot]);
-            p[knee] = k;
-            p[ankle] = a;
+            place_leg(p, row, ta, tf, &lengths[t]);
         }
     }
     out
