@@ -42,6 +42,20 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   42.0 / 40.7 / 39.3); at 4, 22.98 to 22.72 on average (seed 2 21.2 to 21.6; lerp
   25.54). The Bandai test takes (15.4 / 8.3 at 2 / 4) and clip 012314 did not move by
   0.05 cm;
+- beyond the ends the ratio is also scaled by ``travelling``: nothing where the nearest
+  span's keyframes go at STILL_PACE (0.2 m/s) or less, all of it from WALK_PACE (0.5
+  m/s). Keyframes that slow show a body that shifts its weight or steps about, and
+  what it does next is not in them: on the CMU windows where lerp is closest (below 35
+  cm at 2 given frames, 72 of 132 placements) the model lost to lerp by 1.6 cm, most of
+  it beyond the ends, where its root drifted on (root XZ error 14.8 cm before the first
+  keyframe against lerp's 10.9). Measured on stored samples of the default model (K =
+  3, ``models/scripts/replay_eval.py``; joint error at 2 / 4 given frames, before ->
+  after): the CMU windows, 4 placements, 38.49 / 22.71 -> 38.15 / 22.71 cm (lerp 40.44
+  / 25.54), those 72 placements 20.41 -> 19.36 (lerp 18.82); clip 012314, 20
+  placements, 93.40 / 55.79 -> 92.87 / 55.81 (lerp 92.59 / 55.48); the Bandai test
+  takes 15.07 / 7.92 -> 15.07 / 7.87. With 0.1-0.3 m/s: 38.26 / 22.74 on CMU, 93.00 /
+  55.80 on 012314; with 0.3-0.8 m/s: 37.30 / 23.01 and 92.87 / 55.84 (a slow walk
+  loses its travel);
 - the XZ velocity and height channels jitter from frame to frame as the poses do, so
   both go through the poses' Gaussian (``pmg.smooth.gaussian``, sigma 1 frame, over the
   generated frames) before anything else uses them. Root acceleration on the CMU windows
@@ -92,7 +106,7 @@ import math
 
 import numpy as np
 
-from .motion import PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
+from .motion import FPS, PMG_DIM, PMG_RIC, NUM_JOINTS, rot_y
 from .smooth import gaussian, smooth_poses
 
 ROOT_ROT_VEL = 4  # 267 index of the HumanML3D root angular velocity (half the yaw change)
@@ -104,6 +118,12 @@ FADE = 10
 #: Frames over which a keyframe's pose mismatch fades out beyond the first and the last
 #: given frame (1 s at 20 fps); between two given frames it is spread over the whole span.
 POSE_FADE_OUT = 20
+#: Keyframe paces (m/s) of the span next to the first (last) given frame: at or below
+#: STILL_PACE the keyframes show a body that shifts its weight or steps about, not one
+#: that travels, and beyond them the root stays where they leave it; from WALK_PACE (a
+#: slow walk) on the model's travel is kept; linear in between (``travelling``).
+STILL_PACE = 0.2
+WALK_PACE = 0.5
 
 
 def _wrap(a: float) -> float:
@@ -215,18 +235,25 @@ def travel_ratio(keyframes: np.ndarray, model: np.ndarray) -> float:
     return float(np.clip((k @ m) / mm, 0.0, 1.0))
 
 
+def travelling(pace: float) -> float:
+    """How much the keyframes next to the first (last) given frame travel, in [0, 1]: 0 at
+    a pace (m/frame) of STILL_PACE m/s or less, 1 from WALK_PACE m/s, linear between."""
+    return float(np.clip((pace * FPS - STILL_PACE) / (WALK_PACE - STILL_PACE), 0.0, 1.0))
+
+
 def beyond_ratio(r: float, pace: float, v: np.ndarray) -> float:
     """The scale of the turn and the steps before the first (after the last) given frame:
     the nearest span's travel ratio ``r``, lowered to ``pace / s`` when that is smaller,
     where ``pace`` is the span's keyframe displacement per frame and ``s`` the mean
-    length of the model's steps ``v`` [M, 2] there (m/frame). Past the keyframes the model
-    goes back to the pace its training walks had; the keyframes say how fast this motion
-    moves, so it goes on no faster than they do (its steps keep their shape). No steps,
-    or steps under 1 nanometre: ``r``."""
+    length of the model's steps ``v`` [M, 2] there (m/frame), and times
+    ``travelling(pace)``. Past the keyframes the model goes back to the pace its training
+    walks had; the keyframes say how fast this motion moves, so it goes on no faster than
+    they do (its steps keep their shape), and not at all when they show a body that does
+    not travel. No steps, or steps under 1 nanometre: ``r travelling(pace)``."""
     s = float(np.linalg.norm(v, axis=1).mean()) if len(v) else 0.0
     if s < 1e-9:
-        return r
-    return min(r, pace / s)
+        return r * travelling(pace)
+    return min(r, pace / s) * travelling(pace)
 
 
 def _step(v: np.ndarray, phi: float) -> np.ndarray:

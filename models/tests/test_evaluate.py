@@ -470,3 +470,71 @@ def test_walk_stance_runs_on_the_tiny_bundle_and_measures_a_variant(synth, tmp_p
     assert "| a person walks forward |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         W.main([*args, "--real-prefix", "a person"])  # no --data to take the clips from
+
+
+def test_error_breakdown_splits_the_error_by_region_part_and_lerp_bin():
+    """A root that walks 5 cm per frame along +Z and swerves 10 cm (a sine) between the
+    given frames 10 and 20, the pose fixed: lerp misses the swerve between them and holds
+    the root beyond; a "model" that is the real motion between them and holds beyond as
+    lerp does is 0 between, lerp's own figures beyond, and wins the placement."""
+    B = load_script("error_breakdown")
+    n = 40
+    t = np.arange(n)
+    real = np.repeat((_pose() - _pose()[0] * np.array([1.0, 0.0, 1.0]))[None], n, axis=0)
+    swerve = np.where((t >= 10) & (t <= 20), 0.1 * np.sin(np.pi * (t - 10) / 10), 0.0)
+    real[..., 0] += swerve[:, None]
+    real[..., 2] += 0.05 * t[:, None]
+    frames = [10, 20]
+    lerp = E.lerp_baseline(n, frames, real[frames])
+    model = lerp.copy()
+    model[10:21] = real[10:21]
+    res = B.breakdown([{"given": 2, "column": "pmg_k3", "frames": frames, "motion": model, "real": real}])
+    regs = res["given_2"]["regions"]
+    assert [regs["lerp"][r]["frames"] for r in B.REGIONS] == [10, 9, 19]
+    assert regs["pmg_k3"]["between"]["joint"] == 0.0
+    assert regs["lerp"]["between"]["root_xz"] == pytest.approx(100 * swerve[11:20].mean(), abs=0.01)
+    assert regs["lerp"]["between"]["pose"] == 0.0  # the swerve is all in the root
+    for r in ("before", "after"):
+        assert regs["pmg_k3"][r] == regs["lerp"][r]
+        assert regs["lerp"][r]["root_xz"] > 0 and regs["lerp"][r]["pose"] == 0.0
+    grp = res["given_2"]["by_lerp_error"]["pmg_k3"]
+    assert sum(v["placements"] for v in grp.values()) == 1
+    (only,) = [v for v in grp.values()]
+    assert only["model_wins"] == 1.0 and only["model"] < only["lerp"]
+    assert "| pmg_k3 | between | 9 |" in B.render(res)
+
+
+def test_error_breakdown_on_a_pmg_eval_run_of_the_tiny_bundle(synth, tmp_path, capsys):
+    """End to end: every count of given frames, every K and lerp, the regions' frames
+    summing to pmg-eval's own count of frames that were not given; a replay of stored
+    samples gives the same breakdown."""
+    B = load_script("error_breakdown")
+    R = load_script("replay_eval")
+    args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
+            "40", "--steps", "3", "--threads", "1", "--travel-seeds", "1", "--travel-frames", "40",
+            "--travel-prompts", "1", "--no-figure", "--quiet"]
+    store = tmp_path / "samples.pkl"
+    R.main(["record", str(store), "--", *args, "--json", str(tmp_path / "rec.json")])
+    assert B.main(["--json", str(tmp_path / "a.json"), "--", *args]) == 0
+    assert B.main(["--replay", str(store), "--json", str(tmp_path / "b.json"), "--", *args]) == 0
+    a, b = (json.loads((tmp_path / f"{x}.json").read_text()) for x in "ab")
+    rec = json.loads((tmp_path / "rec.json").read_text())
+    assert a == b
+    assert set(a) == {f"given_{g}" for g in E.GIVEN_COUNTS}
+    for g in E.GIVEN_COUNTS:
+        regs = a[f"given_{g}"]["regions"]
+        assert set(regs) == {"pmg_k1", "pmg_k3", "lerp"}
+        for col in regs:
+            assert sum(regs[col][r]["frames"] for r in B.REGIONS) == rec["mpjpe_m"][f"given_{g}"]["frames"]
+    assert "## given 2 frames" in capsys.readouterr().out
+    # --seeds 2 pools the runs of --seed 0 and --seed 1
+    assert B.main(["--json", str(tmp_path / "s1.json"), "--", *args, "--seed", "1"]) == 0
+    assert B.main(["--seeds", "2", "--json", str(tmp_path / "both.json"), "--", *args]) == 0
+    s1, both = (json.loads((tmp_path / f"{x}.json").read_text()) for x in ("s1", "both"))
+    for g in E.GIVEN_COUNTS:
+        frames = [sum(r[f"given_{g}"]["regions"]["lerp"][x]["frames"] for x in B.REGIONS) for r in (a, s1, both)]
+        assert frames[2] == frames[0] + frames[1]
+    with pytest.raises(SystemExit, match="--variant needs --replay"):
+        B.main(["--variant", "x.py", "--", *args])
+    with pytest.raises(SystemExit, match="--seeds"):
+        B.main(["--seeds", "2", "--", *args, "--seed", "3"])

@@ -459,33 +459,64 @@ def test_travel_ratio_keeps_the_model_to_the_travel_the_given_frames_show():
 
 
 def test_beyond_the_keyframes_the_model_goes_no_faster_than_they_do():
-    """The keyframes walk 2 cm per frame; the model as fast between them, then 10 cm per
-    frame from 5 frames past the last: there it goes on at the keyframes' pace. Slower
-    than them (before the first) it keeps its own steps."""
-    assert decode.beyond_ratio(1.0, 0.02, np.array([[0.0, 0.1]] * 5)) == pytest.approx(0.2)
+    """The keyframes walk 3 cm per frame (0.6 m/s); the model as fast between them, then
+    10 cm per frame from 5 frames past the last: there it goes on at the keyframes' pace.
+    Slower than them (before the first) it keeps its own steps."""
+    assert decode.beyond_ratio(1.0, 0.03, np.array([[0.0, 0.1]] * 5)) == pytest.approx(0.3)
     assert decode.beyond_ratio(0.5, 0.2, np.array([[0.0, 0.1]] * 5)) == 0.5  # never above r
-    assert decode.beyond_ratio(0.7, 0.0, np.zeros((5, 2))) == 0.7  # no steps to slow
-    assert decode.beyond_ratio(0.7, 0.0, np.zeros((0, 2))) == 0.7
+    assert decode.beyond_ratio(0.7, 0.03, np.zeros((5, 2))) == 0.7  # no steps to slow
+    assert decode.beyond_ratio(0.7, 0.03, np.zeros((0, 2))) == 0.7
     n = 60
     raw = _raw_still(n, _pose())
     raw[:, 4] = 0.0
     raw[:, 5:7] = [0.0, 0.01]
-    raw[10:36, 5:7] = [0.0, 0.02]
+    raw[10:36, 5:7] = [0.0, 0.03]
     raw[36:, 5:7] = [0.0, 0.1]
     given = np.zeros(n, bool)
     given[[10, 30]] = True
     raw[10, 0:4] = [0.0, 0.0, 0.9, 0.0]
-    raw[30, 0:4] = [0.0, 0.0, 0.9, 0.4]
+    raw[30, 0:4] = [0.0, 0.0, 0.9, 0.6]
     _, root, _ = decode.decode_root(raw, given)
     after = np.linalg.norm(np.diff(root[30:, [0, 2]], axis=0), axis=1)
-    assert after.mean() == pytest.approx(0.02, abs=1e-12)
-    assert after[-1] > 0.019  # the model's steps keep their shape: the last are the longest
+    assert after.mean() == pytest.approx(0.03, abs=1e-12)
+    assert after[-1] > 0.029  # the model's steps keep their shape: the last are the longest
     before = np.diff(root[:11, 2])
-    assert before[:5] == pytest.approx(0.01, abs=1e-9)  # its own pace, not sped up to 2 cm
+    assert before[:5] == pytest.approx(0.01, abs=1e-9)  # its own pace, not sped up to 3 cm
     # keyframes that walk 10 cm per frame: past them the model walks on at 10 cm
     raw[30, 0:4] = [0.0, 0.0, 0.9, 2.0]
     _, root, _ = decode.decode_root(raw, given)
     assert np.diff(root[-10:, 2]) == pytest.approx(0.1, abs=1e-9)
+
+
+def test_beyond_keyframes_that_do_not_travel_the_root_stays():
+    """Keyframes 20 frames apart and 10 cm (0.1 m/s: a body shifting its weight, not
+    walking), a model that walks 5 cm per frame and turns all along: before the first and
+    after the last the root neither moves nor turns. At 0.35 m/s, half way between
+    STILL_PACE and WALK_PACE, it goes on at half their pace."""
+    assert decode.travelling(decode.STILL_PACE / 20.0) == 0.0
+    assert decode.travelling(decode.WALK_PACE / 20.0) == 1.0
+    assert decode.travelling(0.35 / 20.0) == pytest.approx(0.5)
+    assert decode.beyond_ratio(0.7, 0.0, np.zeros((5, 2))) == 0.0
+    n = 60
+    raw = _raw_still(n, _pose())
+    raw[:, 4] = 0.01
+    raw[:, 5:7] = [0.0, 0.05]
+    given = np.zeros(n, bool)
+    given[[10, 30]] = True
+    raw[10, 0:4] = [0.0, 0.0, 0.9, 0.0]
+    raw[30, 0:4] = [0.0, 0.0, 0.9, 0.1]
+    phi, root, _ = decode.decode_root(raw, given)
+    np.testing.assert_allclose(root[30:, [0, 2]], np.broadcast_to([0.0, 0.1], (30, 2)), atol=1e-12)
+    np.testing.assert_allclose(root[:11, [0, 2]], 0.0, atol=1e-12)
+    np.testing.assert_allclose(phi[30:], 0.0, atol=1e-12)
+    np.testing.assert_allclose(phi[:11], 0.0, atol=1e-12)
+    # 0.35 m in 20 frames (0.35 m/s) and a model that walks straight on: past the last
+    # keyframe it goes on at half the keyframes' pace
+    raw[:, 4] = 0.0
+    raw[30, 0:4] = [0.0, 0.0, 0.9, 0.35]
+    _, root, _ = decode.decode_root(raw, given)
+    after = np.linalg.norm(np.diff(root[30:, [0, 2]], axis=0), axis=1)
+    np.testing.assert_allclose(after, 0.5 * 0.35 / 20, atol=1e-12)
 
 
 def test_foot_lock_lets_go_of_a_foot_the_body_leaves_behind():

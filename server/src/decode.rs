@@ -20,7 +20,8 @@
 //!   before the mismatch is spread, and beyond the first (last) given frame the steps
 //!   and the turn by the ratio of the first (last) span with a generated frame inside,
 //!   lowered where the model's mean step there is longer than that span's pace
-//!   ([`beyond_ratio`]: its keyframe displacement per frame).
+//!   ([`beyond_ratio`]: its keyframe displacement per frame), and to nothing where
+//!   that pace is a body shifting its weight rather than travelling ([`travelling`]).
 //!   On motion it does not know the model walks where the keyframes stand (the
 //!   figures are in `pmg.decode`'s docstring);
 //! - the XZ velocity and height channels jitter from frame to frame as the poses do:
@@ -66,6 +67,14 @@ pub const FADE: usize = 10;
 /// Frames over which a keyframe's pose mismatch fades out beyond the first and the last
 /// given frame (1 s at 20 fps); between two given frames it is spread over the span.
 pub const POSE_FADE_OUT: usize = 20;
+/// The features' frame rate (HumanML3D's 20 fps).
+const FPS: f64 = 20.0;
+/// Keyframe paces (m/s) of the span next to the first (last) given frame: at or below
+/// `STILL_PACE` the keyframes show a body that shifts its weight or steps about, not one
+/// that travels, and beyond them the root stays where they leave it; from `WALK_PACE` (a
+/// slow walk) on the model's travel is kept; linear in between ([`travelling`]).
+pub const STILL_PACE: f64 = 0.2;
+pub const WALK_PACE: f64 = 0.5;
 
 /// Root-relative poses (ric, joints 1..21) of one frame, f64.
 pub type Ric = [[f64; 3]; JOINTS - 1];
@@ -185,21 +194,30 @@ pub fn travel_ratio(keyed: [f64; 2], model: [f64; 2]) -> f64 {
     ((keyed[0] * model[0] + keyed[1] * model[1]) / mm).clamp(0.0, 1.0)
 }
 
+/// How much the keyframes next to the first (last) given frame travel, in [0, 1]
+/// (`pmg.decode.travelling`): 0 at a pace (m/frame) of `STILL_PACE` m/s or less, 1 from
+/// `WALK_PACE` m/s, linear between.
+pub fn travelling(pace: f64) -> f64 {
+    ((pace * FPS - STILL_PACE) / (WALK_PACE - STILL_PACE)).clamp(0.0, 1.0)
+}
+
 /// The scale of the turn and the steps before the first (after the last) given frame
 /// (`pmg.decode.beyond_ratio`): the nearest span's travel ratio `r`, lowered to
 /// `pace / s` when that is smaller, where `pace` is the span's keyframe displacement per
-/// frame and `s` the mean length of the model's steps `v` there. Past the keyframes the
-/// model goes back to its training walks' pace; the keyframes say how fast this motion
-/// moves. No steps, or steps under 1 nanometre: `r`.
+/// frame and `s` the mean length of the model's steps `v` there, and times
+/// [`travelling`]`(pace)`. Past the keyframes the model goes back to its training walks'
+/// pace; the keyframes say how fast this motion moves, and whether it travels at all.
+/// No steps, or steps under 1 nanometre: `r travelling(pace)`.
 pub fn beyond_ratio(r: f64, pace: f64, v: &[[f64; 2]]) -> f64 {
-    if v.is_empty() {
-        return r;
-    }
-    let s = v.iter().map(|d| d[0].hypot(d[1])).sum::<f64>() / v.len() as f64;
+    let s = if v.is_empty() {
+        0.0
+    } else {
+        v.iter().map(|d| d[0].hypot(d[1])).sum::<f64>() / v.len() as f64
+    };
     if s < 1e-9 {
-        return r;
+        return r * travelling(pace);
     }
-    r.min(pace / s)
+    r.min(pace / s) * travelling(pace)
 }
 
 /// The share `f(u)` of a span's XZ mismatch added at `u = (t - a) / (b - a)`: linear,
@@ -642,19 +660,19 @@ mod tests {
 
     #[test]
     fn beyond_the_keyframes_the_model_goes_no_faster_than_they_do() {
-        assert!((beyond_ratio(1.0, 0.02, &[[0.0, 0.1]; 5]) - 0.2).abs() < 1e-12);
+        assert!((beyond_ratio(1.0, 0.03, &[[0.0, 0.1]; 5]) - 0.3).abs() < 1e-12);
         assert_eq!(beyond_ratio(0.5, 0.2, &[[0.0, 0.1]; 5]), 0.5); // never above r
-        assert_eq!(beyond_ratio(0.7, 0.0, &[[0.0; 2]; 5]), 0.7); // no steps to slow
-        assert_eq!(beyond_ratio(0.7, 0.0, &[]), 0.7);
-        // the keyframes walk 2 cm per frame, the model as fast between them, then 10 cm
-        // per frame from 5 frames past the last; before the first it walks 1 cm
+        assert_eq!(beyond_ratio(0.7, 0.03, &[[0.0; 2]; 5]), 0.7); // no steps to slow
+        assert_eq!(beyond_ratio(0.7, 0.03, &[]), 0.7);
+        // the keyframes walk 3 cm per frame (0.6 m/s), the model as fast between them,
+        // then 10 cm per frame from 5 frames past the last; before the first it walks 1 cm
         let n = 60;
         let mut raw = frames(n);
         for t in 0..n {
             let vz = if t < 10 {
                 0.01
             } else if t < 36 {
-                0.02
+                0.03
             } else {
                 0.1
             };
@@ -663,14 +681,14 @@ mod tests {
         let mut given = vec![false; n];
         given[10] = true;
         given[30] = true;
-        set(&mut raw, 30, 3, 0.4);
+        set(&mut raw, 30, 3, 0.6);
         let r = decode_root(&raw, &given, &vec![true; n]);
         let step =
             |t: usize| (r.root[t][0] - r.root[t - 1][0]).hypot(r.root[t][2] - r.root[t - 1][2]);
         // past the last it goes on at the keyframes' pace, its steps keeping their shape
         let mean = (31..n).map(step).sum::<f64>() / (n - 31) as f64;
-        assert!((mean - 0.02).abs() < 1e-6, "{mean}");
-        assert!(step(n - 1) > 0.019);
+        assert!((mean - 0.03).abs() < 1e-6, "{mean}");
+        assert!(step(n - 1) > 0.029);
         // slower than them, it keeps its own steps
         for t in 1..6 {
             assert!((r.root[t][2] - r.root[t - 1][2] - 0.01).abs() < 1e-6, "{t}");
@@ -680,6 +698,46 @@ mod tests {
         let r = decode_root(&raw, &given, &vec![true; n]);
         for t in n - 9..n {
             assert!((r.root[t][2] - r.root[t - 1][2] - 0.1).abs() < 1e-6, "{t}");
+        }
+    }
+
+    #[test]
+    fn beyond_keyframes_that_do_not_travel_the_root_stays() {
+        // keyframes 20 frames and 10 cm apart (0.1 m/s: a body shifting its weight), a
+        // model that walks 5 cm per frame and turns all along
+        assert_eq!(travelling(STILL_PACE / FPS), 0.0);
+        assert_eq!(travelling(WALK_PACE / FPS), 1.0);
+        assert!((travelling(0.35 / FPS) - 0.5).abs() < 1e-12);
+        assert_eq!(beyond_ratio(0.7, 0.0, &[[0.0; 2]; 5]), 0.0);
+        let n = 60;
+        let mut raw = frames(n);
+        for t in 0..n {
+            set(&mut raw, t, ROOT_ROT_VEL, 0.01);
+            set(&mut raw, t, ROOT_LIN_VEL + 1, 0.05);
+        }
+        let mut given = vec![false; n];
+        given[10] = true;
+        given[30] = true;
+        set(&mut raw, 30, 3, 0.1);
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        for t in (0..=10).chain(30..n) {
+            let z = if t >= 30 { 0.1 } else { 0.0 };
+            assert!(r.phi[t].abs() < 1e-12, "{t}");
+            assert!(
+                r.root[t][0].abs() < 1e-12 && (r.root[t][2] - z).abs() < 1e-6,
+                "{t}"
+            );
+        }
+        // 0.35 m in 20 frames (0.35 m/s) and a model that walks straight on: past the
+        // last keyframe it goes on at half the keyframes' pace
+        for t in 0..n {
+            set(&mut raw, t, ROOT_ROT_VEL, 0.0);
+        }
+        set(&mut raw, 30, 3, 0.35);
+        let r = decode_root(&raw, &given, &vec![true; n]);
+        for t in 31..n {
+            let d = (r.root[t][0] - r.root[t - 1][0]).hypot(r.root[t][2] - r.root[t - 1][2]);
+            assert!((d - 0.5 * 0.35 / 20.0).abs() < 1e-6, "{t}: {d}");
         }
     }
 

@@ -1,0 +1,236 @@
+"""Where the model's joint error against lerp's comes from, on any pmg-eval run.
+
+pmg-eval gives one joint error per count of given frames. This script splits it, for
+the model (every K run) and for lerp, by where a frame lies and by what it is made of:
+
+- region: before the first given frame, between two, after the last;
+- part: the root's XZ, and the pose around it (the joints less the root's XZ);
+- the placements grouped by lerp's own error (``--bins``, cm): the motions that
+  interpolation already gets close to, and those it does not.
+
+It answers questions such as "does the model lose to lerp beyond the ends or between
+the keyframes, in the root or in the pose, on easy placements or hard ones?". Each
+cell is a mean over the frames that were not given, in cm; "frames" counts them, and
+"share" is the region's part of all of them.
+
+    python models/scripts/error_breakdown.py [--seeds N] [--json OUT] -- PMG-EVAL ARGS
+    python models/scripts/error_breakdown.py --replay SAMPLES.pkl [--variant F.py] -- PMG-EVAL ARGS
+
+``--seeds N`` pools N runs, pmg-eval's ``--seed S`` for S = 0..N-1 (new placements and
+noise each, as models/scripts/unseen_eval.py does). ``--replay`` answers the network's
+calls from a store of ``replay_eval.py record`` (same pmg-eval arguments; with
+``--seeds``, ``{seed}`` in the path stands for S), so that a change of the output
+stages is measured in seconds; ``--variant`` patches them first, as in replay_eval.py.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import runpy
+import sys
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+import pmg.sampler as sampler  # noqa: E402
+from pmg import evaluate  # noqa: E402
+
+REGIONS = ("before", "between", "after")
+FLAT = np.array([1.0, 0.0, 1.0])  # the root's XZ
+
+
+def frame_errors(motion: np.ndarray, real: np.ndarray) -> dict[str, np.ndarray]:
+    """Per frame (m): mean joint error, the root's XZ error, and the mean error of the
+    pose around the root's XZ."""
+    return {"joint": np.linalg.norm(motion - real, axis=-1).mean(1),
+            "root_xz": np.linalg.norm((motion - real)[:, 0, [0, 2]], axis=-1),
+            "pose": np.linalg.norm((motion - motion[:, :1] * FLAT) - (real - real[:, :1] * FLAT), axis=-1).mean(1)}
+
+
+def regions(n: int, frames) -> np.ndarray:
+    """Region index per frame (0 before the first given frame, 1 between, 2 after the
+    last; -1 at a given frame)."""
+    t = np.arange(n)
+    frames = sorted(int(f) for f in frames)
+    r = np.where(t < frames[0], 0, np.where(t > frames[-1], 2, 1))
+    r[frames] = -1
+    return r
+
+
+def breakdown(placements, bins=(20.0, 35.0, 50.0)) -> dict:
+    """``placements``: dicts with "given" (count), "column" (e.g. "pmg_k3"), "frames",
+    "motion" [N, 22, 3] and "real" [N, 22, 3]. Per given count and column (lerp added
+    from the same keyframes): per region the frame count and mean errors (cm), and per
+    bin of lerp's placement error the placements' mean errors and the model's share of
+    wins."""
+    sums: dict = {}
+    groups: dict = {}
+    seen = set()  # placements whose lerp is counted (K = 1 and 3 share theirs)
+    edges = [0.0, *[float(b) for b in bins], float("inf")]
+    for p in placements:
+        real = np.asarray(p["real"], np.float64)
+        n = len(real)
+        fr = sorted(int(f) for f in p["frames"])
+        reg = regions(n, fr)
+        other = reg >= 0
+        lerp = evaluate.lerp_baseline(n, fr, real[fr]).astype(np.float64)
+        g = int(p["given"])
+        scores = {}
+        first = (g, tuple(fr), real.tobytes()) not in seen
+        seen.add((g, tuple(fr), real.tobytes()))
+        for col, mo in ((p["column"], np.asarray(p["motion"], np.float64)), ("lerp", lerp)):
+            e = frame_errors(mo, real)
+            scores[col] = float(e["joint"][other].mean())
+            if col == "lerp" and not first:
+                continue
+            s = sums.setdefault(g, {}).setdefault(col, {})
+            for i, name in enumerate(REGIONS):
+                m = reg == i
+                cell = s.setdefault(name, {"frames": 0, "joint": 0.0, "root_xz": 0.0, "pose": 0.0})
+                cell["frames"] += int(m.sum())
+                for k in ("joint", "root_xz", "pose"):
+                    cell[k] += float(e[k][m].sum())
+        lo = next(i for i in range(len(edges) - 1) if 100 * scores["lerp"] < edges[i + 1])
+        key = f"{edges[lo]:g}-{edges[lo + 1]:g}"
+        grp = groups.setdefault(g, {}).setdefault(p["column"], {}).setdefault(
+            key, {"placements": 0, "lerp": 0.0, "model": 0.0, "wins": 0})
+        grp["placements"] += 1
+        grp["lerp"] += 100 * scores["lerp"]
+        grp["model"] += 100 * scores[p["column"]]
+        grp["wins"] += int(scores[p["column"]] < scores["lerp"])
+    out = {}
+    for g in sorted(sums):
+        cols = {}
+        for col, s in sums[g].items():
+            total = sum(s[r]["frames"] for r in REGIONS)
+            cols[col] = {r: {"frames": s[r]["frames"], "share": round(s[r]["frames"] / total, 3) if total else None,
+                             **{k: (round(100 * s[r][k] / s[r]["frames"], 2) if s[r]["frames"] else None)
+                                for k in ("joint", "root_xz", "pose")}} for r in REGIONS}
+        by_lerp = {col: {k: {"placements": v["placements"], "lerp": round(v["lerp"] / v["placements"], 2),
+                             "model": round(v["model"] / v["placements"], 2),
+                             "model_wins": round(v["wins"] / v["placements"], 2)} for k, v in grp.items()}
+                   for col, grp in groups.get(g, {}).items()}
+        out[f"given_{g}"] = {"regions": cols, "by_lerp_error": by_lerp}
+    return out
+
+
+def render(res: dict) -> str:
+    lines = []
+    for gk, r in res.items():
+        lines.append(f"## {gk.replace('_', ' ')} frames")
+        lines.append("| column | region | frames | share | joint | root XZ | pose |")
+        lines.append("|---|---|---|---|---|---|---|")
+        for col, regs in sorted(r["regions"].items(), key=lambda kv: kv[0] == "lerp"):
+            for name in REGIONS:
+                c = regs[name]
+                lines.append(f"| {col} | {name} | {c['frames']} | {c['share']} | {c['joint']} | {c['root_xz']} | "
+                             f"{c['pose']} |")
+        lines.append("")
+        lines.append("| column | lerp's error (cm) | placements | lerp | model | model wins |")
+        lines.append("|---|---|---|---|---|---|")
+        for col, grp in r["by_lerp_error"].items():
+            for k, v in sorted(grp.items(), key=lambda kv: float(kv[0].split("-")[0])):
+                lines.append(f"| {col} | {k} | {v['placements']} | {v['lerp']} | {v['model']} | {v['model_wins']} |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def _capture(placements: list):
+    """pmg.evaluate.evaluate's generations and the real clips, from inside its loop:
+    pmg-eval scores each generation with ``score(g, col, motion[other], real)``, which
+    gives neither the whole motion nor the frames, so this wraps the two calls that do
+    (``given_frames`` and the model's ``generate``)."""
+    real_given, real_generate = evaluate.given_frames, evaluate.EvalModel.generate
+    state = {}
+
+    def given_frames(n_frames, count, seed, clip_index):
+        fr = real_given(n_frames, count, seed, clip_index)
+        state["frames"] = fr
+        return fr
+
+    def generate(self, text, n_frames, keyframes, stages, steps, guidance, seed):
+        out = real_generate(self, text, n_frames, keyframes, stages, steps, guidance, seed)
+        frames, clip = list(state.get("frames", [])), state.get("clip")
+        if (keyframes and clip is not None and [int(f) for f, _ in keyframes] == frames
+                and all(np.array_equal(np.asarray(j), clip[f]) for f, j in keyframes)):
+            placements.append({"given": len(keyframes), "column": f"pmg_k{stages}", "frames": frames,
+                               "motion": np.asarray(out), "real": clip})
+        return out
+
+    real_load = evaluate.load_clips
+
+    def load_clips(*a, **k):
+        clips, eligible = real_load(*a, **k)
+        return [_Tracked(c, state) for c in clips], eligible
+
+    return (given_frames, generate, load_clips), (real_given, real_generate, real_load)
+
+
+class _Tracked:
+    """A TestClip whose ``joints`` access records the clip as the one being scored."""
+
+    def __init__(self, clip, state):
+        self._clip, self._state = clip, state
+        self.id, self.caption = clip.id, clip.caption
+
+    @property
+    def joints(self):
+        self._state["clip"] = self._clip.joints
+        return self._clip.joints
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if "--" not in argv:
+        raise SystemExit("error_breakdown: pmg-eval's arguments go after --")
+    cut = argv.index("--")
+    p = argparse.ArgumentParser(prog="error_breakdown.py", description=__doc__.split("\n\n")[0])
+    p.add_argument("--seeds", type=int, help="pool pmg-eval runs with --seed 0..N-1")
+    p.add_argument("--replay", help="a store of replay_eval.py record: answer the network's calls from it "
+                                    "({seed} in the path: the run's seed)")
+    p.add_argument("--variant", help="with --replay: a Python file run first (patches the output stages)")
+    p.add_argument("--bins", default="20,35,50", help="edges (cm) of lerp's placement error (default 20,35,50)")
+    p.add_argument("--json", help="write the breakdown here too")
+    a = p.parse_args(argv[:cut])
+    if a.variant and not a.replay:
+        raise SystemExit("error_breakdown: --variant needs --replay")
+    try:
+        bins = tuple(float(b) for b in a.bins.split(","))
+    except ValueError:
+        raise SystemExit(f"error_breakdown: --bins must be comma-separated numbers, got {a.bins!r}") from None
+    eval_args = argv[cut + 1:]
+    if a.seeds is not None and (a.seeds < 1 or "--seed" in eval_args):
+        raise SystemExit("error_breakdown: --seeds must be >= 1 and sets pmg-eval's --seed itself")
+    runs = [None] if a.seeds is None else list(range(a.seeds))
+    placements: list = []
+    patched, real = _capture(placements)
+    real_sample, real_output = sampler.sample_with, sampler.output
+    evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = patched
+    try:
+        if a.variant:
+            runpy.run_path(a.variant)
+        for seed in runs:
+            if a.replay:
+                import replay_eval
+
+                with open(a.replay.replace("{seed}", str(seed)), "rb") as f:
+                    store = pickle.load(f)
+                sampler.sample_with, _ = replay_eval._replaying(store)
+                sampler.output = replay_eval._final_output_only(real_output)
+            evaluate.main(eval_args + ([] if seed is None else ["--seed", str(seed)]))
+    finally:
+        evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = real
+        sampler.sample_with, sampler.output = real_sample, real_output
+    res = breakdown(placements, bins)
+    print(render(res))
+    if a.json:
+        Path(a.json).write_text(json.dumps(res, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
