@@ -48,10 +48,11 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   what it does next is not in them: on the CMU windows where lerp is closest (below 35
   cm at 2 given frames, 72 of 132 placements) the model lost to lerp by 1.6 cm, most of
   it beyond the ends, where its root drifted on (root XZ error 14.8 cm before the first
-  keyframe against lerp's 10.9). Measured on stored samples of the default model (K =
-  3, ``models/scripts/replay_eval.py``; joint error at 2 / 4 given frames, before ->
-  after): the CMU windows, 4 placements, 38.49 / 22.71 -> 38.15 / 22.71 cm (lerp 40.44
-  / 25.54), those 72 placements 20.41 -> 19.36 (lerp 18.82); clip 012314, 20
+  keyframe against lerp's 10.9; ``models/scripts/error_breakdown.py --lerp-below 35``).
+  Measured on stored samples of the default model (K = 3, ``--replay``; joint error at 2
+  / 4 given frames, before -> after): the CMU windows, 4 placements, 38.49 / 22.71 ->
+  38.15 / 22.71 cm (lerp 40.44 / 25.54), those 72 placements 20.41 -> 19.36 at 2 (lerp
+  18.82; before the first keyframe 23.99 -> 22.54, lerp 21.11); clip 012314, 20
   placements, 93.40 / 55.79 -> 92.87 / 55.81 (lerp 92.59 / 55.48); the Bandai test
   takes 15.07 / 7.92 -> 15.07 / 7.87. With 0.1-0.3 m/s: 38.26 / 22.74 on CMU, 93.00 /
   55.80 on 012314; with 0.3-0.8 m/s: 37.30 / 23.01 and 92.87 / 55.84 (a slow walk

@@ -6,7 +6,8 @@ the model (every K run) and for lerp, by where a frame lies and by what it is ma
 - region: before the first given frame, between two, after the last;
 - part: the root's XZ, and the pose around it (the joints less the root's XZ);
 - the placements grouped by lerp's own error (``--bins``, cm): the motions that
-  interpolation already gets close to, and those it does not.
+  interpolation already gets close to, and those it does not (``--lerp-below CM`` keeps
+  only the first kind, for the region table too).
 
 It answers questions such as "does the model lose to lerp beyond the ends or between
 the keyframes, in the root or in the pose, on easy placements or hard ones?". Each
@@ -61,12 +62,12 @@ def regions(n: int, frames) -> np.ndarray:
     return r
 
 
-def breakdown(placements, bins=(20.0, 35.0, 50.0)) -> dict:
+def breakdown(placements, bins=(20.0, 35.0, 50.0), lerp_below: float | None = None) -> dict:
     """``placements``: dicts with "given" (count), "column" (e.g. "pmg_k3"), "frames",
     "motion" [N, 22, 3] and "real" [N, 22, 3]. Per given count and column (lerp added
     from the same keyframes): per region the frame count and mean errors (cm), and per
     bin of lerp's placement error the placements' mean errors and the model's share of
-    wins."""
+    wins. With ``lerp_below`` (cm) only the placements where lerp's error is below it."""
     sums: dict = {}
     groups: dict = {}
     seen = set()  # placements whose lerp is counted (K = 1 and 3 share theirs)
@@ -79,12 +80,14 @@ def breakdown(placements, bins=(20.0, 35.0, 50.0)) -> dict:
         other = reg >= 0
         lerp = evaluate.lerp_baseline(n, fr, real[fr]).astype(np.float64)
         g = int(p["given"])
-        scores = {}
+        errors = {col: frame_errors(mo, real) for col, mo in
+                  ((p["column"], np.asarray(p["motion"], np.float64)), ("lerp", lerp))}
+        scores = {col: float(e["joint"][other].mean()) for col, e in errors.items()}
+        if lerp_below is not None and 100 * scores["lerp"] >= lerp_below:
+            continue
         first = (g, tuple(fr), real.tobytes()) not in seen
         seen.add((g, tuple(fr), real.tobytes()))
-        for col, mo in ((p["column"], np.asarray(p["motion"], np.float64)), ("lerp", lerp)):
-            e = frame_errors(mo, real)
-            scores[col] = float(e["joint"][other].mean())
+        for col, e in errors.items():
             if col == "lerp" and not first:
                 continue
             s = sums.setdefault(g, {}).setdefault(col, {})
@@ -194,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
                                     "({seed} in the path: the run's seed)")
     p.add_argument("--variant", help="with --replay: a Python file run first (patches the output stages)")
     p.add_argument("--bins", default="20,35,50", help="edges (cm) of lerp's placement error (default 20,35,50)")
+    p.add_argument("--lerp-below", type=float, help="only the placements where lerp's error is below this (cm)")
     p.add_argument("--json", help="write the breakdown here too")
     a = p.parse_args(argv[:cut])
     if a.variant and not a.replay:
@@ -225,7 +229,7 @@ def main(argv: list[str] | None = None) -> int:
     finally:
         evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = real
         sampler.sample_with, sampler.output = real_sample, real_output
-    res = breakdown(placements, bins)
+    res = breakdown(placements, bins, a.lerp_below)
     print(render(res))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))

@@ -502,6 +502,9 @@ def test_error_breakdown_splits_the_error_by_region_part_and_lerp_bin():
     (only,) = [v for v in grp.values()]
     assert only["model_wins"] == 1.0 and only["model"] < only["lerp"]
     assert "| pmg_k3 | between | 9 |" in B.render(res)
+    placement = [{"given": 2, "column": "pmg_k3", "frames": frames, "motion": model, "real": real}]
+    assert B.breakdown(placement, lerp_below=1000.0) == res
+    assert B.breakdown(placement, lerp_below=only["lerp"] - 0.01) == {}  # lerp's error is not below it
 
 
 def test_error_breakdown_on_a_pmg_eval_run_of_the_tiny_bundle(synth, tmp_path, capsys):
