@@ -145,8 +145,9 @@ def render(res: dict) -> str:
 def _capture(placements: list):
     """pmg.evaluate.evaluate's generations and the real clips, from inside its loop:
     pmg-eval scores each generation with ``score(g, col, motion[other], real)``, which
-    gives neither the whole motion nor the frames, so this wraps the two calls that do
-    (``given_frames`` and the model's ``generate``)."""
+    gives neither the whole motion nor the frames, so this wraps the calls that do:
+    ``given_frames``, the model's ``generate``, and ``load_clips`` (its clips say which
+    one is being scored when their joints are read)."""
     real_given, real_generate = evaluate.given_frames, evaluate.EvalModel.generate
     state = {}
 
