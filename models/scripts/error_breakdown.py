@@ -27,8 +27,8 @@ stages is measured in seconds; ``--variant`` patches them first, as in replay_ev
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
-import pickle
 import runpy
 import sys
 from pathlib import Path
@@ -37,7 +37,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-import pmg.sampler as sampler  # noqa: E402
+import replay_eval  # noqa: E402
 from pmg import evaluate  # noqa: E402
 
 REGIONS = ("before", "between", "after")
@@ -47,9 +47,9 @@ FLAT = np.array([1.0, 0.0, 1.0])  # the root's XZ
 def frame_errors(motion: np.ndarray, real: np.ndarray) -> dict[str, np.ndarray]:
     """Per frame (m): mean joint error, the root's XZ error, and the mean error of the
     pose around the root's XZ."""
-    return {"joint": np.linalg.norm(motion - real, axis=-1).mean(1),
+    return {"joint": evaluate.joint_errors(motion, real).mean(1),
             "root_xz": np.linalg.norm((motion - real)[:, 0, [0, 2]], axis=-1),
-            "pose": np.linalg.norm((motion - motion[:, :1] * FLAT) - (real - real[:, :1] * FLAT), axis=-1).mean(1)}
+            "pose": evaluate.joint_errors(motion - motion[:, :1] * FLAT, real - real[:, :1] * FLAT).mean(1)}
 
 
 def regions(n: int, frames) -> np.ndarray:
@@ -213,23 +213,16 @@ def main(argv: list[str] | None = None) -> int:
     runs = [None] if a.seeds is None else list(range(a.seeds))
     placements: list = []
     patched, real = _capture(placements)
-    real_sample, real_output = sampler.sample_with, sampler.output
     evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = patched
     try:
         if a.variant:
             runpy.run_path(a.variant)
         for seed in runs:
-            if a.replay:
-                import replay_eval
-
-                with open(a.replay.replace("{seed}", str(seed)), "rb") as f:
-                    store = pickle.load(f)
-                sampler.sample_with, _ = replay_eval._replaying(store)
-                sampler.output = replay_eval._final_output_only(real_output)
-            evaluate.main(eval_args + ([] if seed is None else ["--seed", str(seed)]))
+            store = a.replay.replace("{seed}", str(seed)) if a.replay else None
+            with replay_eval.replaying(store) if store else contextlib.nullcontext():
+                evaluate.main(eval_args + ([] if seed is None else ["--seed", str(seed)]))
     finally:
         evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = real
-        sampler.sample_with, sampler.output = real_sample, real_output
     res = breakdown(placements, bins, a.lerp_below)
     print(render(res))
     if a.json:

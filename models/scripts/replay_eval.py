@@ -18,6 +18,7 @@ figure reads, is skipped on replay.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import inspect
 import pickle
 import runpy
@@ -81,6 +82,27 @@ def _final_output_only(real):
     return output
 
 
+@contextlib.contextmanager
+def replaying(path):
+    """Inside, pmg.sampler answers every sample_with call from the store at ``path`` (in
+    call order, each checked against the recorded call) and skips the stage events'
+    output calls; leaving without an error, every recorded call must have been
+    replayed. pmg.sampler is restored on leaving."""
+    with open(path, "rb") as f:
+        store = pickle.load(f)
+    real_sample, real_output = sampler.sample_with, sampler.output
+    sampler.sample_with, calls = _replaying(store)
+    sampler.output = _final_output_only(real_output)
+    try:
+        yield
+        left = sum(1 for _ in calls)
+        if left:
+            raise SystemExit(f"replay_eval: {left} recorded calls were not replayed: "
+                             "replay with the record's pmg-eval arguments")
+    finally:
+        sampler.sample_with, sampler.output = real_sample, real_output
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:
@@ -93,29 +115,21 @@ def main(argv: list[str] | None = None) -> int:
     a = p.parse_args(argv[:cut])
     if a.variant and a.mode == "record":
         raise SystemExit("replay_eval: --variant is for replay (record stores the network's samples)")
-    real_sample, real_output = sampler.sample_with, sampler.output
-    try:
-        if a.mode == "record":
-            store: list = []
-            sampler.sample_with = _recording(store)
+    if a.mode == "record":
+        store: list = []
+        real_sample = sampler.sample_with
+        sampler.sample_with = _recording(store)
+        try:
             rc = evaluate.main(argv[cut + 1:])
-            with open(a.samples, "wb") as f:
-                pickle.dump(store, f)
-            return rc
-        with open(a.samples, "rb") as f:
-            store = pickle.load(f)
-        sampler.sample_with, calls = _replaying(store)
-        sampler.output = _final_output_only(real_output)
+        finally:
+            sampler.sample_with = real_sample
+        with open(a.samples, "wb") as f:
+            pickle.dump(store, f)
+        return rc
+    with replaying(a.samples):
         if a.variant:
             runpy.run_path(a.variant)
-        rc = evaluate.main(argv[cut + 1:])
-        left = sum(1 for _ in calls)
-        if left:
-            raise SystemExit(f"replay_eval: {left} recorded calls were not replayed: "
-                             "replay with the record's pmg-eval arguments")
-        return rc
-    finally:
-        sampler.sample_with, sampler.output = real_sample, real_output
+        return evaluate.main(argv[cut + 1:])
 
 
 if __name__ == "__main__":
