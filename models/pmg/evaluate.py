@@ -9,7 +9,8 @@ Figures (every definition is in docs/results.md, which this script writes):
 - keyframe error: joint distance between the output and the given poses at the given frames
   (max and mean, metres);
 - MPJPE (metres, world space) against the real clip at the frames that were not given, with
-  1, 2, 4 and 8 given frames at seeded random positions, for each K of ``--stages``, with two
+  1, 2, 4 and 8 given frames (at seeded random positions, or spread evenly with
+  ``--placement``), for each K of ``--stages``, with two
   trivial baselines from the same given frames (hold the nearest given pose; linear
   interpolation between given poses);
 - transition at given frames: joint displacement between a given frame and its neighbours
@@ -579,10 +580,26 @@ def _derive(*keys: int) -> int:
     return int(np.random.SeedSequence([int(k) for k in keys]).generate_state(1)[0])
 
 
-def given_frames(n_frames: int, count: int, seed: int, clip_index: int) -> list[int]:
-    """``count`` distinct frames of [0, n_frames), seeded by (seed, clip index, count)."""
-    rng = np.random.default_rng([seed, clip_index, count])
-    return sorted(rng.choice(n_frames, size=count, replace=False).tolist())
+#: How the given frames are placed in a test clip (``--placement``): "random", seeded by
+#: (seed, clip index, count); "ends", evenly spaced from the first frame to the last (only
+#: in-betweening); "centred", the centres of ``count`` equal parts of the clip (in-betweening
+#: and half a part beyond each end). A caller's keyframes are often spread like the last
+#: two, and interpolation is hardest to beat there: no frame lies far beyond a keyframe.
+PLACEMENTS = ("random", "ends", "centred")
+
+
+def given_frames(n_frames: int, count: int, seed: int, clip_index: int, placement: str = "random") -> list[int]:
+    """``count`` distinct frames of [0, n_frames) placed as ``placement`` says (:data:`PLACEMENTS`)."""
+    if placement == "random":
+        rng = np.random.default_rng([seed, clip_index, count])
+        return sorted(rng.choice(n_frames, size=count, replace=False).tolist())
+    if count > n_frames:
+        raise ValueError(f"{count} given frames in {n_frames}")
+    if placement == "ends":
+        return sorted({int(round(x)) for x in np.linspace(0, n_frames - 1, count)}) if count > 1 else [0]
+    if placement == "centred":
+        return [int((i + 0.5) * n_frames / count) for i in range(count)]
+    raise ValueError(f"placement {placement!r}: one of {', '.join(PLACEMENTS)}")
 
 
 # --------------------------------------------------------------------------------------------
@@ -768,7 +785,7 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
              stages: Sequence[int] = (1, 3), steps: int | None = None, guidance: float | None = None,
              given_counts: Sequence[int] = GIVEN_COUNTS, control_seeds: int = 5, control_frames: int = 80,
              travel_seeds: int = 5, travel_frames: int = 120, travel_stages: int = 3, travel_prompts: int = 4,
-             figure: str | Path | None = None, figure_clips: int = 4,
+             placement: str = "random", figure: str | Path | None = None, figure_clips: int = 4,
              command: str | None = None, log: Callable[[str], None] | None = None) -> dict:
     """Run every figure; returns the "evaluation" dict (JSON-ready). With ``figure`` (a PNG
     path) also draws the picture of :func:`write_figure`."""
@@ -818,7 +835,7 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
     for ci, clip in enumerate(clips):
         n = len(clip.joints)
         for g in given_counts:
-            frames = given_frames(n, g, seed, ci)
+            frames = given_frames(n, g, seed, ci, placement)
             kfs = [(f, clip.joints[f]) for f in frames]
             fs = set(frames)
             other = [t for t in range(n) if t not in fs]
@@ -975,7 +992,7 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         "model": model.info,
         "data": {"root": str(data_root), "split": split, "clips": len(clips), "eligible": eligible,
                  "frames": [min_frames, model.max_frames], "ids": [c.id for c in clips]},
-        "settings": {"seed": seed, "stages": stages, "steps": steps, "guidance": guidance,
+        "settings": {"seed": seed, "placement": placement, "stages": stages, "steps": steps, "guidance": guidance,
                      "given_counts": list(given_counts), "skate_height_m": SKATE_HEIGHT,
                      "skate_distance_m": SKATE_DISTANCE, "foot_joints": list(FOOT_JOINTS), "fps": FPS,
                      "control_seeds": control_seeds, "control_frames": control_frames,
@@ -1079,6 +1096,12 @@ def render_done_when(ev: dict) -> list[str]:
     return L
 
 
+def _placement_words(placement: str) -> str:
+    return {"random": "drawn uniformly from the clip (`numpy.random.default_rng([seed, clip index, count])`)",
+            "ends": "spaced evenly from the clip's first frame to its last (`--placement ends`)",
+            "centred": "at the centres of equal parts of the clip (`--placement centred`)"}[placement]
+
+
 def render_results(ev: dict, figure_href: str | None = None) -> str:
     """docs/results.md from an evaluation dict. ``figure_href``: the picture's link from the
     page (default: the file name of ``ev["figure"]["path"]``, i.e. next to the page)."""
@@ -1131,9 +1154,8 @@ def render_results(ev: dict, figure_href: str | None = None) -> str:
     a("")
     a("MPJPE: the mean over the frames of the clip that were not given and the 22 joints of the Euclidean "
       "distance (metres) between the generated and the real joint, in world space (no alignment: the root "
-      f"trajectory counts). Given frames: {', '.join(map(str, st['given_counts']))} distinct frames drawn uniformly "
-      "from the clip "
-      "(`numpy.random.default_rng([seed, clip index, count])`), the same for every row. Baselines from the same "
+      f"trajectory counts). Given frames: {', '.join(map(str, st['given_counts']))} distinct frames "
+      + _placement_words(st.get("placement", "random")) + ", the same for every row. Baselines from the same "
       "given poses: *hold* copies the nearest given pose (the earlier on a tie); *lerp* interpolates joint "
       "positions linearly between consecutive given frames and holds the first/last given pose outside them "
       "(with one given frame both are the held pose). Figures in centimetres.")
@@ -1398,6 +1420,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--split", default="test")
     p.add_argument("--clips", type=int, default=32, help="held-out clips (default 32)")
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--placement", choices=PLACEMENTS, default="random",
+                   help="where the given frames lie in a test clip: seeded random positions (default), evenly "
+                        "spaced from the first frame to the last (ends), or the centres of equal parts (centred)")
     p.add_argument("--stages", type=_stages_arg, default=[1, 3], help="values of K, comma separated (default 1,3)")
     p.add_argument("--steps", type=int, help="UniPC steps (default: the bundle's)")
     p.add_argument("--guidance", type=float, help="guidance scale (default: the bundle's)")
@@ -1456,7 +1481,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ev = evaluate(model, data, split=a.split, n_clips=a.clips, seed=a.seed, stages=a.stages, steps=a.steps,
                   guidance=a.guidance, control_seeds=a.control_seeds, control_frames=a.control_frames,
                   travel_seeds=a.travel_seeds, travel_frames=a.travel_frames, travel_prompts=a.travel_prompts,
-                  figure=figure, figure_clips=a.figure_clips, command=command, log=log)
+                  placement=a.placement, figure=figure, figure_clips=a.figure_clips, command=command, log=log)
     if a.json:
         Path(a.json).write_text(json.dumps(ev, indent=2, allow_nan=False) + "\n", encoding="utf-8")
     if a.write_manifest:

@@ -151,8 +151,8 @@ def _capture(placements: list):
     real_given, real_generate = evaluate.given_frames, evaluate.EvalModel.generate
     state = {}
 
-    def given_frames(n_frames, count, seed, clip_index):
-        fr = real_given(n_frames, count, seed, clip_index)
+    def given_frames(n_frames, count, seed, clip_index, placement="random"):
+        fr = real_given(n_frames, count, seed, clip_index, placement)
         state["frames"] = fr
         return fr
 

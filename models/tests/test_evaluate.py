@@ -152,6 +152,18 @@ def test_given_frames_seeded_distinct_sorted():
     assert a != E.given_frames(50, 4, seed=1, clip_index=3)
 
 
+def test_given_frames_spread_evenly():
+    assert E.given_frames(100, 2, 0, 0, "ends") == [0, 99]
+    assert E.given_frames(100, 4, 0, 0, "ends") == [0, 33, 66, 99]
+    assert E.given_frames(100, 1, 0, 0, "ends") == [0]
+    assert E.given_frames(100, 4, 0, 0, "centred") == [12, 37, 62, 87]
+    assert E.given_frames(100, 1, 0, 0, "centred") == [50]
+    # the same for every seed and clip: the placement is the clip's, not the draw's
+    assert E.given_frames(100, 4, 5, 7, "centred") == E.given_frames(100, 4, 0, 0, "centred")
+    with pytest.raises(ValueError, match="placement 'middle'"):
+        E.given_frames(100, 2, 0, 0, "middle")
+
+
 # --------------------------------------------------------------------------------------------
 # the run, with a stub model: its wiring against the metric functions
 # --------------------------------------------------------------------------------------------
