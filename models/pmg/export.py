@@ -26,6 +26,7 @@ import contextlib
 import io
 import json
 import logging
+import math
 import shutil
 import sys
 import tempfile
@@ -644,8 +645,13 @@ def export_bundle(
     evaluation: dict | None = None,
     golden: bool = True,
     quiet: bool = False,
+    guidance: float = 3.0,
 ) -> dict:
-    """Export a checkpoint as a bundle in `out`; returns the manifest."""
+    """Export a checkpoint as a bundle in `out`; returns the manifest. ``guidance``: the
+    bundle's default guidance scale (3.0, the paper's; the golden fixtures use 3.0 either
+    way)."""
+    if not (math.isfinite(float(guidance)) and 0.0 <= float(guidance) <= 10.0):
+        raise SystemExit(f"guidance must be a number in [0, 10] (the service's range), got {guidance}")
     torch.manual_seed(0)
     checkpoint, out = Path(checkpoint), Path(out)
     ckpt = torch.load(checkpoint, map_location="cpu", weights_only=False)
@@ -705,7 +711,7 @@ def export_bundle(
             "description": description or f"PMG (arXiv 2503.13300) exported from run {name!r}",
             "motion": {"fps": FPS, "joints": NUM_JOINTS, "feature_dim": PMG_DIM,
                        "min_frames": int(min_frames), "max_frames": max_frames},
-            "defaults": {"stages": 3, "steps": 10, "guidance": 3.0},
+            "defaults": {"stages": 3, "steps": 10, "guidance": float(guidance)},
             "diffusion": {"num_train_timesteps": 1000, "beta_schedule": "linear", "beta_start": 0.0001,
                           "beta_end": 0.02, "prediction_type": "sample"},
             "sampler": {"name": "unipc", "solver_order": 2, "solver_type": "bh2", "predict_x0": True,
@@ -767,6 +773,8 @@ def main(argv=None) -> None:
     p.add_argument("--data-license")
     p.add_argument("--data-attribution", default="")
     p.add_argument("--evaluation", help="JSON file of evaluation results to record in the manifest")
+    p.add_argument("--guidance", type=float, default=3.0, help="the bundle's default guidance scale (default 3.0, "
+                                                               "the paper's)")
     p.add_argument("--no-golden", action="store_true", help="skip golden/ (not a valid bundle for the Rust tests)")
     p.add_argument("--quiet", action="store_true")
     a = p.parse_args(argv)
@@ -778,7 +786,8 @@ def main(argv=None) -> None:
     try:
         export_bundle(a.checkpoint, a.out, clip_checkpoint=a.clip_checkpoint, int8=a.int8, model_id=a.model_id,
                       description=a.description, min_frames=a.min_frames, max_frames=a.max_frames,
-                      data_info=data_info, evaluation=evaluation, golden=not a.no_golden, quiet=a.quiet)
+                      data_info=data_info, evaluation=evaluation, golden=not a.no_golden, quiet=a.quiet,
+                      guidance=a.guidance)
     except ExportCheckError as e:
         raise SystemExit(f"pmg-export: export check failed: {e}") from None
 

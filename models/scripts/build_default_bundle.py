@@ -5,7 +5,8 @@
         --out models/bundles/default
 
 1. `pmg.export.export_bundle` with int8 variants (ONNX Runtime vs PyTorch parity is
-   checked there), without golden/ (the cross-language fixtures live in the tiny bundle).
+   checked there), without golden/ (the cross-language fixtures live in the tiny bundle),
+   and the default guidance scale ``GUIDANCE``.
 2. The text encoder ships in a compact form only, to keep the repository small (fp32
    MiniLM is 90 MB): int8 (dynamic quantization) when its token features keep a cosine
    of at least 0.99 to fp32 on every token of every caption of the training data, else
@@ -33,6 +34,13 @@ from pmg.bundle import load_bundle, write_manifest
 from pmg.data import read_captions
 from pmg.export import export_bundle
 from tokenizers import Tokenizer
+
+#: The default model's guidance scale: 2.0, not the paper's 3.0. Measured with pmg-eval (K = 3,
+#: joint error at 2 / 4 given frames, docs/default-model.md "Guidance scale"): the Bandai
+#: test takes 15.07 / 7.87 cm at 3.0, 13.0 / 6.6 at 2.0; the CMU windows it never saw
+#: (unseen_eval.py, 4 seeds) 38.15 / 22.71 -> 38.54 / 21.63 (lerp 40.44 / 25.54); text
+#: control and travel hold at both.
+GUIDANCE = 2.0
 
 DATA = {
     "name": "Bandai Namco Research Motion Dataset (datasets 1 and 2), imported with pmg-import-bvh",
@@ -107,7 +115,7 @@ def main(argv=None) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         tmp = Path(tmp) / "bundle"
         export_bundle(ckpt, tmp, int8=True, model_id="pmg-bandai-small", golden=False,
-                      min_frames=a.min_frames, data_info=DATA,
+                      min_frames=a.min_frames, data_info=DATA, guidance=GUIDANCE,
                       description="PMG (small, CPU-trained) on the Bandai Namco mocap; "
                                   "text encoder all-MiniLM-L6-v2 (compact form: see graphs.text_encoder)")
         texts = captions(data)

@@ -225,9 +225,14 @@ def test_golden_fixtures_follow_the_contract(fresh):
 def test_cli_without_golden(modules, fresh, tmp_path):
     ck, _, _ = modules
     out = tmp_path / "cli"
-    main(["--checkpoint", str(ck), "--out", str(out), "--no-golden", "--min-frames", "16", "--quiet"])
+    main(["--checkpoint", str(ck), "--out", str(out), "--no-golden", "--min-frames", "16", "--guidance", "2.5",
+          "--quiet"])
     b = load_bundle(out)
     assert not (out / "golden").exists() and all(b.graph_path(g).is_file() for g in GRAPHS)
+    assert b.manifest["defaults"] == {"stages": 3, "steps": 10, "guidance": 2.5}
+    assert load_bundle(fresh).manifest["defaults"]["guidance"] == 3.0  # the paper's, when not given
+    with pytest.raises(SystemExit, match=r"guidance must be a number in \[0, 10\]"):
+        main(["--checkpoint", str(ck), "--out", str(tmp_path / "bad"), "--no-golden", "--guidance", "11", "--quiet"])
     # the export is deterministic given the checkpoint: the same graph bytes as the bundle
     # exported from an identically built checkpoint on this machine
     for g in GRAPHS:
