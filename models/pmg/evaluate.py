@@ -595,8 +595,8 @@ def given_frames(n_frames: int, count: int, seed: int, clip_index: int, placemen
         return sorted(rng.choice(n_frames, size=count, replace=False).tolist())
     if count > n_frames:
         raise ValueError(f"{count} given frames in {n_frames}")
-    if placement == "ends":
-        return sorted({int(round(x)) for x in np.linspace(0, n_frames - 1, count)}) if count > 1 else [0]
+    if placement == "ends":  # spaced >= 1 frame apart (count <= n_frames): distinct after rounding
+        return [int(round(x)) for x in np.linspace(0, n_frames - 1, count)]
     if placement == "centred":
         return [int((i + 0.5) * n_frames / count) for i in range(count)]
     raise ValueError(f"placement {placement!r}: one of {', '.join(PLACEMENTS)}")
