@@ -50,6 +50,7 @@ OPSET = 18
 PARITY_TOL = 1e-4  # ONNX Runtime vs PyTorch, max abs, per graph
 GOLDEN_TOL = 1e-4  # ONNX Runtime sampler vs PyTorch sampler on the golden cases
 STAGE_TOL = 1e-5  # step(prepare(...)) vs the unsplit denoiser, both ONNX Runtime, max abs
+PAPER_GUIDANCE = 3.0  # the paper's guidance scale: the golden fixtures' and a bundle's default unless told
 
 INPUTS = {
     "text_encoder": ["input_ids", "attention_mask"],
@@ -495,7 +496,7 @@ def golden_cases(min_frames: int, max_frames: int) -> list[dict]:
 
 
 def write_golden(model: PMGModel, enc: TextEncoder, mean, std, contact_height, out: Path,
-                 min_frames: int, max_frames: int, steps: int = 10, guidance: float = 3.0) -> list[dict]:
+                 min_frames: int, max_frames: int, steps: int = 10, guidance: float = PAPER_GUIDANCE) -> list[dict]:
     """golden/cases.json + .npy arrays (contract section 5) from the PyTorch sampler."""
     from pmg.sampler import generate
 
@@ -645,7 +646,7 @@ def export_bundle(
     evaluation: dict | None = None,
     golden: bool = True,
     quiet: bool = False,
-    guidance: float = 3.0,
+    guidance: float = PAPER_GUIDANCE,
 ) -> dict:
     """Export a checkpoint as a bundle in `out`; returns the manifest. ``guidance``: the
     bundle's default guidance scale (3.0, the paper's; the golden fixtures use 3.0 either
@@ -773,7 +774,7 @@ def main(argv=None) -> None:
     p.add_argument("--data-license")
     p.add_argument("--data-attribution", default="")
     p.add_argument("--evaluation", help="JSON file of evaluation results to record in the manifest")
-    p.add_argument("--guidance", type=float, default=3.0, help="the bundle's default guidance scale (default 3.0, "
+    p.add_argument("--guidance", type=float, default=PAPER_GUIDANCE, help="the bundle's default guidance scale (default 3.0, "
                                                                "the paper's)")
     p.add_argument("--no-golden", action="store_true", help="skip golden/ (not a valid bundle for the Rust tests)")
     p.add_argument("--quiet", action="store_true")

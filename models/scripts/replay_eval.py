@@ -51,6 +51,8 @@ FORMAT = "replay_eval/2"  # 2: the pmg-eval arguments are stored with the calls
 #: pmg-eval options that write files (with their value, but --write-manifest): a replay
 #: of the recorded arguments leaves them out, so that it does not overwrite the record's.
 _WRITES = {"--json": 1, "--results": 1, "--figure": 1, "--write-manifest": 0}
+#: compare's motion figures: pmg-eval's quality measures over all counts of given frames.
+_MOTION = ("root_accel_mps2", "joint_accel_mps2", "slide_speed_mps")
 
 
 def _key(args: tuple, kwargs: dict) -> tuple:
@@ -177,7 +179,7 @@ def comparison(pairs: list[tuple[dict, dict]]) -> dict:
                 **{c: {which: round(100 * float(np.mean([r[i]["mpjpe_m"][gk][c] for r in runs])), 2)
                        for i, which in enumerate(("base", "variant"))} for c in cols},
                 "lerp": round(100 * float(np.mean([r[0]["mpjpe_m"][gk]["lerp"] for r in runs])), 2)}
-        for k in ("root_accel_mps2", "joint_accel_mps2", "slide_speed_mps"):
+        for k in _MOTION:
             row["all_given"][k] = {c: {which: round(float(np.mean([r[i]["quality"]["all_given"][c][k] for r in runs])), 3)
                                        for i, which in enumerate(("base", "variant"))} for c in cols}
         out[name] = row
@@ -185,18 +187,19 @@ def comparison(pairs: list[tuple[dict, dict]]) -> dict:
 
 
 def render_comparison(res: dict, variant: str) -> str:
+    counts = list(next(iter(res.values()))["error_cm"])  # given_1, given_2, ...
     lines = [f"checked-out output stages -> {variant}; joint error in cm at non-given frames", "",
              "| data, placement, guidance | stores | column | " + " | ".join(
-                 g.replace("given_", "") + " given" for g in next(iter(res.values()))["error_cm"]) +
+                 g.replace("given_", "") + " given" for g in counts) +
              " | root acc. (m/s^2) | all-joint acc. (m/s^2) | slide (m/s) |",
-             "|---|---|---|" + "---|" * (len(next(iter(res.values()))["error_cm"]) + 3)]
+             "|---|---|---|" + "---|" * (len(counts) + len(_MOTION))]
     for name, row in res.items():
         cols = list(next(iter(row["error_cm"].values())))
         for c in cols:
             cells = [f"{e[c]['base']:.2f} -> {e[c]['variant']:.2f}" if c != "lerp" else f"{e[c]:.2f}"
                      for e in row["error_cm"].values()]
             acc = ([f"{row['all_given'][k][c]['base']:.3f} -> {row['all_given'][k][c]['variant']:.3f}"
-                    for k in ("root_accel_mps2", "joint_accel_mps2", "slide_speed_mps")] if c != "lerp" else [""] * 3)
+                    for k in _MOTION] if c != "lerp" else [""] * len(_MOTION))
             lines.append(f"| {name} | {row['stores']} | {c} | " + " | ".join(cells + acc) + " |")
     return "\n".join(lines)
 
