@@ -442,6 +442,7 @@ class EvalModel:
     defaults: dict  # stages, steps, guidance
     info: dict  # what the output records about the model
     data_hint: str | None = None  # the training data root, if recorded
+    self_check: bool = True  # pmg.selfcheck on every generation, as the service does (--no-self-check: off)
 
     def generate(self, text: str, n_frames: int, keyframes, stages: int, steps: int, guidance: float,
                  seed: int) -> np.ndarray:
@@ -452,10 +453,11 @@ class EvalModel:
         g = torch.Generator().manual_seed(int(seed))
         if self.source == "bundle":  # the shipped path: ONNX graphs, the manifest's mean/std/contacts
             res = generate_bundle(self.runner, text, n_frames, keyframes, stages=stages, steps=steps,
-                                  guidance=guidance, generator=g)
+                                  guidance=guidance, generator=g, self_check=self.self_check)
         else:
             res = generate_with(self.runner, text, n_frames, keyframes, self.mean, self.std, self.contact_height,
-                                stages=stages, steps=steps, guidance=guidance, generator=g)
+                                stages=stages, steps=steps, guidance=guidance, generator=g,
+                                self_check=self.self_check)
         return res.joints
 
 
@@ -993,7 +995,7 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
         "data": {"root": str(data_root), "split": split, "clips": len(clips), "eligible": eligible,
                  "frames": [min_frames, model.max_frames], "ids": [c.id for c in clips]},
         "settings": {"seed": seed, "placement": placement, "stages": stages, "steps": steps, "guidance": guidance,
-                     "given_counts": list(given_counts), "skate_height_m": SKATE_HEIGHT,
+                     "self_check": bool(model.self_check), "given_counts": list(given_counts), "skate_height_m": SKATE_HEIGHT,
                      "skate_distance_m": SKATE_DISTANCE, "foot_joints": list(FOOT_JOINTS), "fps": FPS,
                      "control_seeds": control_seeds, "control_frames": control_frames,
                      "plant_height_m": PLANT_HEIGHT, "slide_speed_mps": SLIDE_SPEED,
@@ -1128,6 +1130,11 @@ def render_results(ev: dict, figure_href: str | None = None) -> str:
       "evaluation record). Each clip is generated at its own length with its first caption.")
     a(f"- Sampler: K in {{{', '.join(map(str, ks))}}}, {st['steps']} UniPC steps, guidance {st['guidance']}; "
       f"one sample per clip and setting (noise seeded from seed, clip and number of given frames).")
+    if st.get("self_check") is not None:
+        a("- Self-check (`pmg.selfcheck`, the service's `self_check`): "
+          + ("on, as the service runs it: from 3 given frames, one generation more per given frame without "
+             "it, and the motion moved toward the keyframes' interpolation as far as the model missed them."
+             if st["self_check"] else "off (`--no-self-check`)."))
     rt = ev["runtime"]
     a(f"- Runtime: {rt['seconds']:.0f} s for {rt['generations']} generations "
       f"({rt['seconds_per_generation']:.2f} s each) on {rt['machine']}"
@@ -1438,6 +1445,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--figure-clips", type=int, default=4, help="test takes in the picture (default 4)")
     p.add_argument("--no-figure", action="store_true", help="do not draw the picture")
     p.add_argument("--int8", action="store_true", help="use the bundle's int8 graphs")
+    p.add_argument("--no-self-check", action="store_true",
+                   help="leave out the keyframes' check on the model (pmg.selfcheck), which the service runs by "
+                        "default from 3 given frames")
     p.add_argument("--threads", type=int, default=0, help="ONNX Runtime / torch threads (0: library default)")
     p.add_argument("--clip-checkpoint", help="local CLIP directory (checkpoints with the CLIP text encoder)")
     p.add_argument("--write-manifest", action="store_true", help="write the figures to the bundle's manifest.json "
@@ -1467,6 +1477,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
     model = load_model(a.bundle, a.checkpoint, int8=a.int8, threads=a.threads or None,
                        clip_checkpoint=a.clip_checkpoint)
+    model.self_check = not a.no_self_check
     data = a.data or model.data_hint
     if not data or not Path(data).is_dir():
         p.error(f"--data is needed (the model records {model.data_hint!r}, not a directory here)")

@@ -5,7 +5,9 @@ order (docs/contract.md section 7).
    given frames; joints from ric, smoothed over time (``pmg.smooth``); then
    ``pmg.trust``: as far as the model does not carry the keyframes' poses on, its poses
    give way to the keyframes' (their interpolation between two, beyond the ends the
-   keyframe's own pose while the body stays near it);
+   keyframe's own pose while the body stays near it); then, with the request's
+   self-check (``pmg.selfcheck``), every generated frame moved by ``1 - trust`` toward the
+   keyframes' interpolation;
 2. ``pmg.skeleton``: IK to joint rotations, FK on the keyframes' offsets (the
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
@@ -25,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from . import decode, floor, footlock, skeleton, trust
+from . import decode, floor, footlock, selfcheck, skeleton, trust
 from .motion import DEFAULT_CONTACT_HEIGHT, PMG_CONTACT, CanonicalTransform, output_placement
 
 
@@ -38,20 +40,22 @@ class Output:
 
 
 def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None,
-                     foot_lock: bool = True, contact_height=DEFAULT_CONTACT_HEIGHT) -> np.ndarray:
+                     foot_lock: bool = True, contact_height=DEFAULT_CONTACT_HEIGHT,
+                     trust_weight: float = 1.0) -> np.ndarray:
     """Canonical joints [N, 22, 3] (float64) of raw features [N, 267] (stages 1-5);
     rows outside ``known`` are 0. ``contact_height``: the bundle's (manifest keyframe
-    section)."""
-    return _canonical(raw, given, known, foot_lock, contact_height)[0]
+    section); ``trust_weight``: the self-check's (1: the model's motion as it is)."""
+    return _canonical(raw, given, known, foot_lock, contact_height, trust_weight)[0]
 
 
-def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray, np.ndarray]:
+def _canonical(raw, given, known, foot_lock, contact_height, trust_weight=1.0) -> tuple[np.ndarray, np.ndarray]:
     """(canonical joints [N, 22, 3], offsets [N, 22, 3]), float64."""
     raw = np.asarray(raw, dtype=np.float64)
     n = len(raw)
     given = np.asarray(given, dtype=bool).reshape(n)
     known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
     decoded = trust.trust_poses(raw, decode.decode_joints(raw, given, known), given, known)
+    decoded = selfcheck.blend(decoded, given, known, trust_weight)
     offsets = skeleton.frame_offsets(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
     lengths = skeleton.bone_lengths(offsets)
     level = floor.floor_level(decoded[given])
@@ -70,12 +74,13 @@ def _canonical(raw, given, known, foot_lock, contact_height) -> tuple[np.ndarray
 def output(raw: np.ndarray, given: np.ndarray, transform: CanonicalTransform, *,
            known: np.ndarray | None = None, foot_lock: bool = True,
            contact_height=DEFAULT_CONTACT_HEIGHT,
-           placement: CanonicalTransform | None = None) -> Output:
+           placement: CanonicalTransform | None = None, trust_weight: float = 1.0) -> Output:
     """World joints and rotations of raw canonical features [N, 267]. ``transform`` is the
     keyframes' canonical transform; ``placement`` (when known, e.g. from an earlier stage)
-    overrides the one derived here (with no given frame it is fixed by frame 0)."""
+    overrides the one derived here (with no given frame it is fixed by frame 0);
+    ``trust_weight``: the self-check's (``pmg.selfcheck``; 1: the model's motion as it is)."""
     given = np.asarray(given, dtype=bool)
-    canon, offsets = _canonical(raw, given, known, foot_lock, contact_height)
+    canon, offsets = _canonical(raw, given, known, foot_lock, contact_height, trust_weight)
     if placement is None:
         placement = output_placement(transform, bool(given.any()), canon[0].astype(np.float32))
     world = placement.invert(canon).astype(np.float64)

@@ -28,6 +28,7 @@ import numpy as np
 import torch
 from diffusers import UniPCMultistepScheduler
 
+from pmg import selfcheck
 from pmg.motion import DEFAULT_CONTACT_HEIGHT, PMG_DIM, encode_keyframes, mask_given
 from pmg.output import output
 from pmg.partition import stage_of_frames
@@ -323,6 +324,7 @@ class GenerateResult:
     transform: object  # pmg.motion.CanonicalTransform: joints = transform.invert(canonical joints)
     rotations: np.ndarray | None = None  # f32 [N, 22, 4] local quaternions (pmg.skeleton)
     stage_joints: list = field(default_factory=list)  # per stage f32 [G_k, 22, 3]: its event's joints
+    trust: float = 1.0  # the self-check's weight (pmg.selfcheck); 1 without it
 
     @property
     def features(self) -> np.ndarray:
@@ -354,12 +356,16 @@ def generate_with(
     noise: Sequence[np.ndarray] | None = None,
     generator: torch.Generator | None = None,
     foot_lock: bool = True,
+    self_check: bool = False,
 ) -> GenerateResult:
     """Keyframes ``[(frame, joints [22, 3]), ...]`` (or dicts with "frame"/"joints") in the
     user's world -> world joints [N, 22, 3]: encode_keyframes, the loop, de-normalize, then
     the output stages of pmg.output (root decoded from the velocity channels and anchored
     to the keyframes, a rigid skeleton, feet locked unless ``foot_lock`` is false, the
-    placement in the user's world)."""
+    placement in the user's world). ``self_check``: from 3 keyframes on, generate once more
+    per keyframe without it, and move the motion toward the keyframes' interpolation as far
+    as the model missed the hidden ones (pmg.selfcheck; its trust is ``result.trust``,
+    and the stage events carry the moved motion too)."""
     if mean is None or std is None:
         raise ValueError("generate needs the 267-dim mean and std")
     mean = np.asarray(mean, np.float32).reshape(-1)
@@ -372,17 +378,26 @@ def generate_with(
     res = sample_with(runner, text, n_frames, frames, values, stages, steps, guidance, noise, generator)
     raw = (res.features * std + mean).astype(np.float32)
     given = res.stage_of_frame == 0
-    out = output(raw, given, transform, foot_lock=foot_lock, contact_height=contact_height)
+    trust = 1.0
+    hidden = selfcheck.hidden_requests(kfs) if self_check else []
+    if hidden:  # after the request's own sampling, so that its noise is the same either way
+        # (the service runs them first: its noise is seeded per job)
+        predicted = {f: generate_with(runner, text, n_frames, rest, mean, std, contact_height, stages, steps,
+                                      guidance, None, generator, foot_lock).joints[f]
+                     for f, rest in hidden}
+        trust = selfcheck.trust_of(int(n_frames), kfs, predicted)
+    out = output(raw, given, transform, foot_lock=foot_lock, contact_height=contact_height, trust_weight=trust)
     # what each stage event carries: the same output stages on the frames obtained so far
     # (the last stage knows every frame: its event carries the final joints, not run again)
     stage_joints = [
         (out if k == res.n_stages else
          output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
-                contact_height=contact_height, placement=out.placement)).joints[res.stage_of_frame == k]
+                contact_height=contact_height, placement=out.placement, trust_weight=trust)
+         ).joints[res.stage_of_frame == k]
         for k in range(1, res.n_stages + 1)
     ]
     return GenerateResult(joints=out.joints, raw=raw, sample=res, transform=out.placement, rotations=out.rotations,
-                          stage_joints=stage_joints)
+                          stage_joints=stage_joints, trust=trust)
 
 
 def generate(model: torch.nn.Module, text_encoder: torch.nn.Module, *args, **kwargs) -> GenerateResult:

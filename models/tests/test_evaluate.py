@@ -601,3 +601,62 @@ def test_error_breakdown_on_a_pmg_eval_run_of_the_tiny_bundle(synth, tmp_path, c
         B.main(["--variant", "x.py", "--", *args])
     with pytest.raises(SystemExit, match="--seeds"):
         B.main(["--seeds", "2", "--", *args, "--seed", "3"])
+
+
+def test_loo_blend_fits_the_trust_the_hidden_frames_earn():
+    """scripts/loo_blend.py: the least-squares weight of lerp + w (model - lerp) at the
+    hidden frames, clipped to [0, 1]; the path's and the pose's apart; the blend passes
+    through a keyframe, where the model and lerp agree."""
+    L = load_script("loo_blend")
+    rng = np.random.default_rng(0)
+    lerp, model = rng.normal(size=(2, 3, 22, 3))
+    assert L.fit_weight(model, lerp, lerp + 0.3 * (model - lerp)) == pytest.approx(0.3)
+    assert L.fit_weight(model, lerp, lerp - (model - lerp)) == 0.0  # the model points away from the truth
+    assert L.fit_weight(model, lerp, model + 2 * (model - lerp)) == 1.0
+    assert L.fit_weight(lerp, lerp, model) == 1.0  # nothing to weigh
+    # the real motion is lerp moved along the model's root path; a model with that path and
+    # a pose off by noise (nothing in the root's XZ) earns the path's trust, not the pose's
+    real = lerp + L.root_path(model) - L.root_path(lerp)
+    off = rng.normal(size=real.shape)
+    off[:, 0, [0, 2]] = 0.0
+    w = L.weights([(real[i] + off[i], lerp[i], real[i]) for i in range(3)])
+    assert w["path"] == pytest.approx(1.0) and w["pose"] == pytest.approx(0.0, abs=1e-9)
+    w = L.weights([(real[i], lerp[i], real[i]) for i in range(3)])
+    assert w == {"one": 1.0, "path": 1.0, "pose": 1.0}
+    assert L.weights([]) == {"one": 1.0, "path": 1.0, "pose": 1.0}
+    b = L.blend(model, lerp, 0.25, 0.75)
+    np.testing.assert_allclose(L.root_path(b), L.root_path(lerp + 0.25 * (model - lerp)), atol=1e-12)
+    np.testing.assert_allclose(b - L.root_path(b), (lerp + 0.75 * (model - lerp)) - L.root_path(lerp + 0.75 * (model - lerp)),
+                               atol=1e-12)
+    np.testing.assert_allclose(L.blend(lerp, lerp, 0.3, 0.6), lerp)
+
+
+def test_loo_blend_runs_on_the_tiny_bundle(synth, tmp_path, capsys):
+    """End to end: 1 + g generations per placement, the fixed blends at 1 and 0 are the
+    model's and lerp's columns, and lerp's column is pmg-eval's own lerp figure."""
+    L = load_script("loo_blend")
+    out = tmp_path / "loo.json"
+    assert L.main(["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--counts", "2,4", "--fixed", "1,0",
+                   "--json", str(out), "--quiet"]) == 0
+    res = json.loads(out.read_text())
+    assert set(res) == {"given_2", "given_4"}
+    for r in res.values():
+        e = r["joint_error_cm"]
+        assert r["placements"] == 2
+        assert e["fixed_1"] == e["model"] and e["fixed_0"] == e["lerp"]
+        assert r["joint_acceleration"]["fixed_1"] == r["joint_acceleration"]["model"]
+        assert all(0.0 <= v <= 1.0 for v in r["mean_weight"].values())
+    rec = {}
+    model = E.load_model(bundle=str(TINY), threads=1)
+    for g in (2, 4):
+        clips, _ = E.load_clips(synth, "test", 2, max(model.min_frames, 5), model.max_frames, 0)
+        errs = []
+        for ci, c in enumerate(clips):
+            fr = E.given_frames(len(c.joints), g, 0, ci)
+            other = [t for t in range(len(c.joints)) if t not in fr]
+            errs.append(E.joint_errors(E.lerp_baseline(len(c.joints), fr, c.joints[fr])[other], c.joints[other]).reshape(-1))
+        rec[g] = round(100 * float(np.concatenate(errs).mean()), 2)
+    assert res["given_2"]["joint_error_cm"]["lerp"] == rec[2] and res["given_4"]["joint_error_cm"]["lerp"] == rec[4]
+    assert "| joint error (cm) |" in capsys.readouterr().out
+    with pytest.raises(SystemExit):
+        L.main(["--bundle", str(TINY), "--data", str(synth), "--fixed", "1.5"])

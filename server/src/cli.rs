@@ -185,6 +185,11 @@ pub struct GenerateArgs {
     /// default a planted foot is pinned so it does not slide.
     #[arg(long, env = "PMG_NO_FOOT_LOCK")]
     pub no_foot_lock: bool,
+    /// Return the model's motion as it is (the request's `self_check: false`); by
+    /// default, from 3 keyframes on, the model is checked on them first and the motion
+    /// moved toward their interpolation as far as it missed them.
+    #[arg(long, env = "PMG_NO_SELF_CHECK")]
+    pub no_self_check: bool,
     /// Output file: `.bvh` a BVH file, `.glb` a binary glTF file (one sample each);
     /// `.npy` joints as f32 [T, 22, 3] ([S, T, 22, 3] for several samples); anything
     /// else the response JSON of POST /v1/generate.
@@ -511,6 +516,7 @@ pub fn generate(args: GenerateArgs) -> Result<(), CliError> {
             formats(args.features, args.rotations, file_format),
         ),
         ("foot_lock", args.no_foot_lock.then_some(false.into())),
+        ("self_check", args.no_self_check.then_some(false.into())),
     ];
     for (name, value) in fields {
         if let Some(value) = value {

@@ -6,8 +6,9 @@
 //!   in ONNX Runtime (used by `bundle` at load and by `backend`).
 //! - `bundle`: load and check a model bundle (manifest, hashes, graph signatures).
 //! - `motion`, `partition`, `unipc`, `noise`: the method's host-side math.
-//! - `decode`, `skeleton`, `footlock`, `output`: the output stages, features to the
-//!   joints and rotations a user gets (docs/contract.md section 7).
+//! - `decode`, `trust`, `selfcheck`, `skeleton`, `footlock`, `floor`, `output`: the
+//!   output stages, features to the joints and rotations a user gets (docs/contract.md
+//!   section 7).
 //! - `export`: BVH and binary glTF files of a motion (`formats: ["bvh"]`, `["glb"]`).
 //! - `backend`: the ONNX Runtime sessions (text encoder, FSD, denoiser).
 //! - `engine`: the job state machine and the thread that owns the backend.
@@ -32,6 +33,7 @@ pub mod noise;
 pub mod output;
 pub mod partition;
 pub mod request;
+pub mod selfcheck;
 pub mod skeleton;
 pub mod smooth;
 pub mod timeline;

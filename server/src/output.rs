@@ -6,7 +6,9 @@
 //!    ([`smooth`](crate::smooth)); then [`trust`](crate::trust): as far as the model
 //!    does not carry the keyframes' poses on, its poses give way to the keyframes' (their
 //!    interpolation between two, beyond the ends the keyframe's own pose while the body
-//!    stays near it);
+//!    stays near it); then, with the request's self-check
+//!    ([`selfcheck`](crate::selfcheck)), every generated frame moved by `1 - trust`
+//!    toward the keyframes' interpolation;
 //! 2. [`skeleton`](crate::skeleton): IK to joint rotations, FK on the keyframes'
 //!    offsets (the reference skeleton without keyframes);
 //! 3. [`footlock`](crate::footlock): feet pinned while in contact: the contact
@@ -30,6 +32,7 @@ use crate::floor;
 use crate::footlock;
 use crate::motion::{Canonical, FEATURE_DIM, JOINTS};
 use crate::request::{Pose, Rotations};
+use crate::selfcheck;
 use crate::skeleton;
 use crate::trust;
 
@@ -52,15 +55,17 @@ pub struct Output {
 
 /// Canonical joints (stages 1-5) of raw (de-normalized) features `[n * 267]`; `given`
 /// marks the given frames, `known` the frames to process (frames outside are 0);
-/// `contact_height` is the bundle's (manifest `keyframe.contact_height`).
+/// `contact_height` is the bundle's (manifest `keyframe.contact_height`); `trust` the
+/// self-check's (1: the model's motion as it is).
 pub fn canonical_joints(
     raw: &[f32],
     given: &[bool],
     known: &[bool],
     foot_lock: bool,
     contact_height: &[f32; 4],
+    trust: f64,
 ) -> Vec<Joints> {
-    canonical(raw, given, known, foot_lock, contact_height).0
+    canonical(raw, given, known, foot_lock, contact_height, trust).0
 }
 
 /// `(canonical joints, offsets)` per frame: [`canonical_joints`] and the skeleton it
@@ -71,10 +76,12 @@ fn canonical(
     known: &[bool],
     foot_lock: bool,
     contact_height: &[f32; 4],
+    trust: f64,
 ) -> (Vec<Joints>, Vec<skeleton::Offsets>) {
     let n = given.len();
     let mut decoded = decode::decode_joints(raw, given, known);
     trust::trust_poses(raw, &mut decoded, given, known);
+    selfcheck::blend(&mut decoded, given, known, trust);
     let keyframes: Vec<(usize, Joints)> = (0..n)
         .filter(|&t| given[t])
         .map(|t| (t, decoded[t]))
@@ -128,6 +135,24 @@ fn to_f64(p: &Pose) -> Joints {
     std::array::from_fn(|j| [p[j][0] as f64, p[j][1] as f64, p[j][2] as f64])
 }
 
+/// What the output stages are asked to do besides the features: the request's
+/// `foot_lock` and the self-check's `trust` (1: the model's motion as it is).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Stages {
+    pub foot_lock: bool,
+    pub trust: f64,
+}
+
+impl Stages {
+    /// The model's motion as it is (no self-check), feet locked or not.
+    pub fn as_is(foot_lock: bool) -> Stages {
+        Stages {
+            foot_lock,
+            trust: 1.0,
+        }
+    }
+}
+
 /// World joints, rotations and offsets of raw canonical features `[n * 267]`.
 /// `transform` is the keyframes' canonical transform; `placement`, when given, overrides
 /// the one derived here (with keyframes `transform`; with none, frame 0 of the canonical
@@ -137,11 +162,18 @@ pub fn output(
     given: &[bool],
     known: &[bool],
     transform: &Canonical,
-    foot_lock: bool,
+    stages: Stages,
     contact_height: &[f32; 4],
     placement: Option<Canonical>,
 ) -> Output {
-    let (canon, offsets) = canonical(raw, given, known, foot_lock, contact_height);
+    let (canon, offsets) = canonical(
+        raw,
+        given,
+        known,
+        stages.foot_lock,
+        contact_height,
+        stages.trust,
+    );
     let placement = placement.unwrap_or_else(|| {
         // the first frame as the f32 joints it would be returned as
         let first = canon.first().map(|p| to_f64(&to_f32(p)));
@@ -228,7 +260,15 @@ mod tests {
         };
         // contact heights 0: with the channels off no foot is locked, every frame is the walk's
         for foot_lock in [true, false] {
-            let out = output(&raw, &given, &[true; 20], &t, foot_lock, &[0.0; 4], None);
+            let out = output(
+                &raw,
+                &given,
+                &[true; 20],
+                &t,
+                Stages::as_is(foot_lock),
+                &[0.0; 4],
+                None,
+            );
             assert_eq!(out.placement, t, "with keyframes, their transform");
             for (f, pose) in poses.iter().enumerate() {
                 let want: Pose = to_f32(&std::array::from_fn(|j| t.to_world(pose[j])));
@@ -270,7 +310,7 @@ mod tests {
             &[false; 8],
             &[true; 8],
             &Canonical::IDENTITY,
-            true,
+            Stages::as_is(true),
             &H,
             None,
         );
@@ -293,8 +333,24 @@ mod tests {
         let t = Canonical::IDENTITY;
         // contact heights 0: no foot is locked (a lock span's pin is its mean, which
         // differs between a run and the whole motion)
-        let part = output(&raw, &given, &known, &t, true, &[0.0; 4], Some(t));
-        let full = output(&raw, &given, &[true; 12], &t, true, &[0.0; 4], Some(t));
+        let part = output(
+            &raw,
+            &given,
+            &known,
+            &t,
+            Stages::as_is(true),
+            &[0.0; 4],
+            Some(t),
+        );
+        let full = output(
+            &raw,
+            &given,
+            &[true; 12],
+            &t,
+            Stages::as_is(true),
+            &[0.0; 4],
+            Some(t),
+        );
         assert_eq!(part.joints[6], [[0.0; 3]; JOINTS]);
         assert_eq!(part.rotations[6], [[1.0, 0.0, 0.0, 0.0]; JOINTS]);
         // frames 0..5 lie on the run that holds the given frame: as in the full motion

@@ -44,6 +44,12 @@ pub struct GenerateRequest {
     pub want_rotations: bool,
     /// Pin the feet while the model's contact channels say so (the output's foot lock).
     pub foot_lock: bool,
+    /// Run the keyframes' check on the model (`selfcheck`) before the job: `api::pipeline`
+    /// does, and hands the job the trust it found. The engine itself ignores it.
+    pub self_check: bool,
+    /// Per sample, the self-check's trust (`selfcheck::blend`), used by the output stages;
+    /// empty: 1 for every sample (the model's motion as it is).
+    pub trust: Vec<f64>,
 }
 
 /// A stretch of the timeline with its own text.
@@ -109,6 +115,8 @@ pub struct SampleResult {
     pub keyframes: Vec<KeyframeReport>,
     /// De-normalized 267-dim features per frame, when asked for.
     pub features: Option<Vec<Vec<f32>>>,
+    /// The self-check's trust in this sample's motion (1: unchecked, or fully trusted).
+    pub trust: f64,
 }
 
 /// Wall-clock milliseconds spent in each part of a request.

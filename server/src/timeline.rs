@@ -185,6 +185,9 @@ pub fn window_request(
         keyframes: context.chain(given).collect(),
         seed: window_seed(base.seed, w, sample),
         samples: 1,
+        // a window's keyframes include its context frames: no check (section 9)
+        self_check: false,
+        trust: Vec::new(),
         ..base.clone()
     }
 }
@@ -245,6 +248,7 @@ impl Assembly {
             stage_frames,
             keyframes: reports,
             features: self.features,
+            trust: 1.0,
         }
     }
 }
@@ -406,6 +410,8 @@ mod tests {
             want_features: false,
             want_rotations: true,
             foot_lock: true,
+            self_check: false,
+            trust: Vec::new(),
         };
         let segments = vec![Segment {
             text: "a".into(),

@@ -72,6 +72,8 @@ fn build(bundle: &Bundle, s: &Spec) -> GenerateRequest {
         want_features: false,
         want_rotations: false,
         foot_lock: true,
+        self_check: false,
+        trust: Vec::new(),
     }
 }
 

@@ -399,7 +399,7 @@ fn valid_request() -> impl Strategy<Value = Value> {
 /// A valid request with one thing changed: a field's value replaced by any value, a
 /// field removed, or a key added.
 fn one_field_off() -> impl Strategy<Value = Value> {
-    const KEYS: [&str; 12] = [
+    const KEYS: [&str; 13] = [
         "text",
         "frames",
         "timeline",
@@ -411,6 +411,7 @@ fn one_field_off() -> impl Strategy<Value = Value> {
         "samples",
         "formats",
         "foot_lock",
+        "self_check",
         "extra",
     ];
     (valid_request(), 0..KEYS.len(), any_json(3), any::<bool>()).prop_map(
@@ -479,6 +480,8 @@ fn proto_request() -> impl Strategy<Value = proto::GenerateRequest> {
                     formats,
                     foot_lock,
                     timeline,
+                    // its parse is proto3's own; the fields around it vary
+                    self_check: None,
                 }
             },
         )
@@ -532,6 +535,7 @@ fn as_proto(doc: &Value) -> proto::GenerateRequest {
             .map(|f| f.iter().map(|s| s.as_str().unwrap().to_string()).collect())
             .unwrap_or_default(),
         foot_lock: doc.get("foot_lock").and_then(Value::as_bool),
+        self_check: doc.get("self_check").and_then(Value::as_bool),
     }
 }
 

@@ -68,6 +68,43 @@ async fn rotations_and_the_foot_lock_on_request() {
 }
 
 #[tokio::test(flavor = "multi_thread")]
+async fn the_self_check_is_on_by_default_and_reports_its_trust() {
+    let mut client = common::grpc_client(server().grpc).await;
+    let mut req = grpc_request(48);
+    req.keyframes = common::golden_keyframes()
+        .iter()
+        .map(|k| pmg_server::api::grpc::proto::Keyframe {
+            frame: k["frame"].as_u64().unwrap() as u32,
+            joints: k["joints"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .flat_map(|xyz| {
+                    xyz.as_array()
+                        .unwrap()
+                        .iter()
+                        .map(|v| v.as_f64().unwrap() as f32)
+                })
+                .collect(),
+        })
+        .collect();
+    let checked = client
+        .generate(req.clone())
+        .await
+        .expect("Generate")
+        .into_inner();
+    req.self_check = Some(false);
+    let plain = client.generate(req).await.expect("Generate").into_inner();
+    let trust = checked.samples[0].trust;
+    assert!((0.0..=1.0).contains(&trust), "{trust}");
+    assert_eq!(plain.samples[0].trust, 1.0);
+    assert_eq!(
+        trust < 1.0,
+        checked.samples[0].joints != plain.samples[0].joints
+    );
+}
+
+#[tokio::test(flavor = "multi_thread")]
 async fn stream_sends_each_stage_then_the_unary_result() {
     let mut client = common::grpc_client(server().grpc).await;
     let mut req = grpc_request(48);

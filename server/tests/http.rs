@@ -352,6 +352,7 @@ async fn openapi_documents_what_the_server_accepts() {
     full["samples"] = json!(1);
     full["formats"] = json!(["joints", "features", "rotations", "bvh", "glb", "glb_bones"]);
     full["foot_lock"] = json!(false);
+    full["self_check"] = json!(true);
     // (`timeline` replaces `text`: it is sent below)
     let documented: Vec<&String> = req["properties"].as_object().unwrap().keys().collect();
     let mut sent: Vec<&String> = full.as_object().unwrap().keys().collect();
@@ -720,4 +721,43 @@ async fn files_in_json_as_downloads_and_over_grpc() {
         (s.bvh.as_slice(), s.glb.as_slice(), s.glb_bones.as_slice()),
         (bvh.as_bytes(), &glb[..], &bones[..])
     );
+}
+
+#[tokio::test(flavor = "multi_thread")]
+async fn the_self_check_runs_from_three_keyframes_and_reports_its_trust() {
+    let addrs = server();
+    let mut req = request(48);
+    req["keyframes"] = json!(common::golden_keyframes());
+    assert_eq!(req["keyframes"].as_array().unwrap().len(), 3);
+    req["samples"] = json!(2);
+    let (status, _, checked) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{checked}");
+    req["self_check"] = json!(false);
+    let (status, _, plain) = generate(addrs, &req).await;
+    assert_eq!(status, StatusCode::OK, "{plain}");
+    for (c, p) in checked["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(plain["samples"].as_array().unwrap())
+    {
+        let trust = c["trust"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&trust), "{trust}");
+        assert_eq!(p["trust"], json!(1.0), "self_check: false");
+        assert!(c["keyframes"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|r| r["max_joint_error"].as_f64().unwrap() < 1e-4));
+        // the same noise: the motions differ only by the trust's move
+        if trust < 1.0 {
+            assert_ne!(c["joints"], p["joints"]);
+        } else {
+            assert_eq!(c["joints"], p["joints"]);
+        }
+    }
+    // two keyframes: nothing to hide
+    let (status, _, two) = generate(addrs, &request(24)).await;
+    assert_eq!(status, StatusCode::OK, "{two}");
+    assert_eq!(two["samples"][0]["trust"], json!(1.0));
 }

@@ -19,10 +19,11 @@ use pmg_server::backend::{Backend, BackendConfig, StageMemory};
 use pmg_server::bundle::{Bundle, LoadOptions};
 use pmg_server::engine::{self, Engine, EngineConfig, NoiseSource, SubmitError};
 use pmg_server::motion;
-use pmg_server::output;
+use pmg_server::output::{self, Stages};
 use pmg_server::partition::Partition;
 use pmg_server::request::Rotations;
 use pmg_server::request::{GenerateRequest, JobEvent, Keyframe, Pose};
+use pmg_server::selfcheck;
 use serde_json::Value;
 
 mod common;
@@ -147,6 +148,8 @@ fn request(bundle: &Bundle, c: &Case) -> GenerateRequest {
         want_features: true,
         want_rotations: false,
         foot_lock: true,
+        self_check: false,
+        trust: Vec::new(),
     }
 }
 
@@ -237,8 +240,8 @@ fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
     );
     let t = &enc.canonical;
     let h = &bundle.manifest.keyframe.contact_height;
-    let locked = output::output(&raw, &given, &all, t, true, h, None);
-    let unlocked = output::output(&raw, &given, &all, t, false, h, None);
+    let locked = output::output(&raw, &given, &all, t, Stages::as_is(true), h, None);
+    let unlocked = output::output(&raw, &given, &all, t, Stages::as_is(false), h, None);
     let mut e = OutputErrors {
         joints: max_abs(
             &flat_joints(&locked.joints),
@@ -256,7 +259,15 @@ fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
     };
     for (k, want) in golden_stage_joints(c).iter().enumerate() {
         let known: Vec<bool> = sof.iter().map(|&s| s <= k + 1).collect();
-        let out = output::output(&raw, &given, &known, t, true, h, Some(locked.placement));
+        let out = output::output(
+            &raw,
+            &given,
+            &known,
+            t,
+            Stages::as_is(true),
+            h,
+            Some(locked.placement),
+        );
         let frames: Vec<Pose> = (0..sof.len())
             .filter(|&fr| sof[fr] == k + 1)
             .map(|fr| out.joints[fr])
@@ -273,6 +284,123 @@ fn output_errors(bundle: &Bundle, c: &Case) -> OutputErrors {
         );
     }
     e
+}
+
+#[test]
+fn self_check_matches_the_python_reference() {
+    // pmg.selfcheck (models/scripts/record_selfcheck_cases.py): the output stages at a
+    // trust below 1 on the golden features, and the trust of hidden-frame predictions
+    let p = repo().join("server/tests/fixtures/selfcheck_cases.json");
+    let doc: Value = serde_json::from_str(&std::fs::read_to_string(&p).expect("fixture")).unwrap();
+    let trust = doc["trust_weight"].as_f64().unwrap();
+    let (bundle, mut backend) = load();
+    let pose = |v: &Value| -> Pose {
+        let x: Vec<f32> = v
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        std::array::from_fn(|j| [x[3 * j], x[3 * j + 1], x[3 * j + 2]])
+    };
+    let (mut worst_joints, mut worst_engine, mut worst_trust, mut inside) =
+        (0.0f64, 0.0f64, 0.0f64, 0);
+    for c in cases() {
+        let Some(want) = doc["cases"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .find(|w| w["name"] == c.name.as_str())
+        else {
+            assert!(c.keyframes.is_empty(), "{}: no fixture", c.name);
+            continue;
+        };
+        let f = |k: &str| c.files[k].as_str().unwrap().to_string();
+        let mut raw = golden_f32(&f("features")).as_slice().unwrap().to_vec();
+        bundle.normalizer.denormalize(&mut raw);
+        let given: Vec<bool> = golden_stage_of_frame(&c).iter().map(|&s| s == 0).collect();
+        let enc = motion::encode_keyframes(
+            &c.keyframes,
+            c.frames,
+            &bundle.normalizer,
+            &bundle.manifest.keyframe.contact_height,
+        );
+        let stages = Stages {
+            foot_lock: true,
+            trust,
+        };
+        let all = vec![true; c.frames];
+        let h = &bundle.manifest.keyframe.contact_height;
+        let out = output::output(&raw, &given, &all, &enc.canonical, stages, h, None);
+        let want_joints: Vec<f32> = want["joints"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|x| x.as_f64().unwrap() as f32)
+            .collect();
+        worst_joints = worst_joints.max(max_abs(&flat_joints(&out.joints), &want_joints));
+        let plain = output::output(
+            &raw,
+            &given,
+            &all,
+            &enc.canonical,
+            Stages::as_is(true),
+            h,
+            None,
+        );
+        assert!(
+            max_abs(&flat_joints(&plain.joints), &want_joints) > 1e-3,
+            "{}: the trust moved the motion",
+            c.name
+        );
+        // the whole engine with the reference noise and the request's trust
+        let req = GenerateRequest {
+            trust: vec![trust],
+            ..request(&bundle, &c)
+        };
+        let got = engine::run_single(&mut backend, &bundle, &req, given_noise(&c)).unwrap();
+        assert_eq!(got.samples[0].trust, trust);
+        worst_engine =
+            worst_engine.max(max_abs(&flat_joints(&got.samples[0].joints), &want_joints));
+        for check in want["checks"].as_array().unwrap() {
+            let predicted: Vec<(usize, Pose)> = check["predicted"]
+                .as_array()
+                .unwrap()
+                .iter()
+                .map(|p| (p["frame"].as_u64().unwrap() as usize, pose(&p["joints"])))
+                .collect();
+            let hidden: Vec<usize> = selfcheck::hidden_indices(c.keyframes.len())
+                .into_iter()
+                .map(|i| c.keyframes[i].frame)
+                .collect();
+            assert_eq!(
+                predicted.iter().map(|p| p.0).collect::<Vec<_>>(),
+                hidden,
+                "{}",
+                c.name
+            );
+            let want_trust = check["trust"].as_f64().unwrap();
+            let got = selfcheck::trust_of(&c.keyframes, &predicted);
+            worst_trust = worst_trust.max((got - want_trust).abs());
+            inside += usize::from(want_trust > 0.0 && want_trust < 1.0);
+        }
+    }
+    assert!(
+        inside >= 2,
+        "the fixture's trusts lie inside (0, 1) in {inside} checks"
+    );
+    assert!(
+        worst_joints <= JOINTS_TOL,
+        "joints at trust {trust}: {worst_joints:e}"
+    );
+    assert!(
+        worst_engine <= JOINTS_TOL,
+        "the engine's joints at trust {trust}: {worst_engine:e}"
+    );
+    assert!(worst_trust <= 1e-6, "trust: {worst_trust:e}");
+    println!(
+        "self-check vs python: output stages {worst_joints:e} m, engine {worst_engine:e} m, trust {worst_trust:e}"
+    );
 }
 
 /// Joints and rotations of the engine end to end vs the reference (docs/contract.md
@@ -515,6 +643,8 @@ fn seeded(
         want_features: false,
         want_rotations: false,
         foot_lock: true,
+        self_check: false,
+        trust: Vec::new(),
     }
 }
 

@@ -399,14 +399,16 @@ async fn wrong_types_are_named() {
         "invalid value: integer `-5`",
     )
     .await;
-    refused_raw(
-        with(request(40), "foot_lock", json!("yes")),
-        StatusCode::UNPROCESSABLE_ENTITY,
-        "schema_mismatch",
-        Some("foot_lock"),
-        "expected a boolean",
-    )
-    .await;
+    for switch in ["foot_lock", "self_check"] {
+        refused_raw(
+            with(request(40), switch, json!("yes")),
+            StatusCode::UNPROCESSABLE_ENTITY,
+            "schema_mismatch",
+            Some(switch),
+            "expected a boolean",
+        )
+        .await;
+    }
     let bad_pose = keyframe_pose(edited_pose(|j| j[2][1] = json!("high")));
     refused_raw(
         bad_pose,

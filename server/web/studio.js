@@ -642,6 +642,7 @@ function buildRequest() {
   // seeds are u64: one past 2^53 stays a string of digits, which requestJson writes unquoted
   if (/^\d+$/.test(seed)) body.seed = Number.isSafeInteger(Number(seed)) ? Number(seed) : seed;
   body.foot_lock = $('foot-lock').checked;
+  body.self_check = $('self-check').checked;
   body.formats = ['joints'];
   return body;
 }
@@ -674,6 +675,7 @@ function applyRequest(body) {
   if (body.frames !== undefined) $('frames').value = String(body.frames);
   for (const k of ['stages', 'steps', 'guidance', 'seed', 'samples']) $(k).value = String(body[k] ?? (k === 'samples' ? '1' : ''));
   $('foot-lock').checked = body.foot_lock !== false;
+  $('self-check').checked = body.self_check !== false;
   clearKeyframes();
   for (const given of body.keyframes ?? []) {
     if (!Array.isArray(given.joints) || given.joints.length !== J) throw new Error(`keyframe at frame ${given.frame}: joints must be ${J} [x, y, z] rows`);

@@ -286,6 +286,7 @@ pub fn body_from_proto(request: proto::GenerateRequest) -> Result<GenerateBody, 
         // proto3 cannot tell an empty list from an absent one: both mean the default.
         formats: (!request.formats.is_empty()).then_some(request.formats),
         foot_lock: request.foot_lock,
+        self_check: request.self_check,
     })
 }
 
@@ -372,6 +373,7 @@ pub fn response_proto(
                 bvh,
                 glb,
                 glb_bones,
+                trust: s.trust,
             })
         })
         .collect::<Result<_, _>>()?;

@@ -378,6 +378,7 @@ fn model_info(bundle: &Bundle, config: &ApiConfig) -> serde_json::Value {
             "samples": 1,
             "formats": ["joints"],
             "foot_lock": validate::DEFAULT_FOOT_LOCK,
+            "self_check": validate::DEFAULT_SELF_CHECK,
         },
         "limits": {
             "frames": {"min": m.motion.min_frames, "max": config.max_request_frames},

@@ -4,8 +4,8 @@
 
 use super::error::ERROR_KINDS;
 use super::validate::{
-    DEFAULT_FOOT_LOCK, FILE_FORMATS, FORMATS, GUIDANCE, JOINTS, MAX_ABS_COORDINATE,
-    MAX_JOINT_SPREAD, MAX_SEGMENTS, SAMPLES, STAGES, STEPS,
+    DEFAULT_FOOT_LOCK, DEFAULT_SELF_CHECK, FILE_FORMATS, FORMATS, GUIDANCE, JOINTS,
+    MAX_ABS_COORDINATE, MAX_JOINT_SPREAD, MAX_SEGMENTS, SAMPLES, STAGES, STEPS,
 };
 use super::ApiConfig;
 use crate::bundle::Bundle;
@@ -216,6 +216,10 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     "foot_lock": {
                         "type": ["boolean", "null"], "default": DEFAULT_FOOT_LOCK,
                         "description": "Pin a foot while the model's foot-contact channels say it is planted, so it does not slide (two-bone leg IK, carried from one step to the next across the swing), and raise it in each swing so that it clears the floor; keyframes are never moved. Absent or null means true."
+                    },
+                    "self_check": {
+                        "type": ["boolean", "null"], "default": DEFAULT_SELF_CHECK,
+                        "description": "From 3 keyframes on (in a request of one window): generate once more per keyframe without it (8 of them at most, evenly spread), and move the motion toward the keyframes' linear interpolation as far as the model missed the hidden ones; each sample's `trust` says how far the model was trusted. On motion unlike the model's training data this keeps it from being worse than the interpolation; it costs one generation per hidden keyframe. Absent or null means true."
                     }
                 }
             }));
@@ -291,7 +295,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
             }));
     schemas.insert("Sample".into(), json!({
                 "type": "object",
-                "required": ["stages", "keyframes"],
+                "required": ["stages", "keyframes", "trust"],
                 "properties": {
                     "joints": {
                         "type": "array", "items": {"$ref": "#/components/schemas/Pose"},
@@ -299,6 +303,10 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     },
                     "stages": {"type": "array", "items": {"$ref": "#/components/schemas/StageFrames"}, "description": "Which frames each stage produced, in stage order."},
                     "keyframes": {"type": "array", "items": {"$ref": "#/components/schemas/KeyframeReport"}},
+                    "trust": {
+                        "type": "number", "minimum": 0, "maximum": 1,
+                        "description": "The self-check's trust in the model's motion: the motion is the keyframes' interpolation plus this share of the model's difference from it (before the skeleton and the foot lock). 1 when the check did not run (`self_check` false, fewer than 3 keyframes, or a motion of several windows)."
+                    },
                     "features": {
                         "type": "array", "items": number_array(feature_dim),
                         "description": format!("One {feature_dim}-value feature row per frame; present when `formats` includes `features`.")
@@ -401,7 +409,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                         "properties": {
                             "stages": {"type": "integer"}, "steps": {"type": "integer"}, "guidance": {"type": "number"},
                             "samples": {"type": "integer"}, "formats": {"type": "array", "items": {"type": "string"}},
-                            "foot_lock": {"type": "boolean"}
+                            "foot_lock": {"type": "boolean"}, "self_check": {"type": "boolean"}
                         }
                     },
                     "limits": {

@@ -1,15 +1,18 @@
 //! The transport-independent request path: validate and tokenize, queue the
 //! job on the engine, then read its events until `Done`, a failure, or the
 //! deadline. A request longer than one window runs its windows here, one after
-//! another (`timeline` lays them out). HTTP, gRPC and the CLI all go through here.
+//! another (`timeline` lays them out); a request of one window with the self-check
+//! runs its hidden jobs first (`selfcheck`), then its own job with the trust they
+//! gave. HTTP, gRPC and the CLI all go through here.
 
 use super::error::ApiError;
 use super::validate::{self, Formats, GenerateBody, Limits, Validated};
 use crate::engine::{EngineHandle, Hold, SubmitError, SubmitOptions};
 use crate::metrics::METRICS;
 use crate::request::{
-    GenerateRequest, GenerateResult, JobEvent, Segment, StageUpdate, Timings, WindowUpdate,
+    GenerateRequest, GenerateResult, JobEvent, Pose, Segment, StageUpdate, Timings, WindowUpdate,
 };
+use crate::selfcheck;
 use crate::timeline::{self, Window};
 use std::collections::VecDeque;
 use std::sync::atomic::{AtomicUsize, Ordering};
@@ -35,10 +38,44 @@ pub struct Submitted {
     _accepted: Option<Accepted>,
 }
 
-/// One engine job, or a timeline's windows one after another.
+/// One engine job, the self-check's jobs before it, or a timeline's windows one after
+/// another.
 enum Run {
-    Single(mpsc::Receiver<JobEvent>),
+    Single(mpsc::Receiver<JobEvent>, Option<std::time::Instant>),
+    Check(Box<CheckRun>),
     Timeline(Box<TimelineRun>),
+}
+
+/// The self-check's hidden jobs (one per keyframe, each without it), which run before
+/// the request's own job; `Single` carries when they started, for the total time.
+struct CheckRun {
+    request: GenerateRequest,
+    /// The frame each hidden job leaves out, in job order.
+    frames: Vec<usize>,
+    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
+    /// Per hidden job, its result once done.
+    results: Vec<Option<GenerateResult>>,
+    started: std::time::Instant,
+    /// Keeps the engine's workers through a shutdown until the request's job is queued.
+    _hold: Hold,
+}
+
+impl CheckRun {
+    /// Per sample, the trust the hidden keyframes give the model: sample `s` of each
+    /// hidden job predicts the frame that job left out.
+    fn trust(&self) -> Vec<f64> {
+        (0..self.request.samples)
+            .map(|s| {
+                let predicted: Vec<(usize, Pose)> = self
+                    .frames
+                    .iter()
+                    .zip(&self.results)
+                    .filter_map(|(&f, r)| Some((f, *r.as_ref()?.samples.get(s)?.joints.get(f)?)))
+                    .collect();
+                selfcheck::trust_of(&self.request.keyframes, &predicted)
+            })
+            .collect()
+    }
 }
 
 /// The state of a timeline between two calls of [`Submitted::next`]: the running
@@ -173,12 +210,33 @@ pub fn start(
         deadline: Some(deadline.at.into_std()),
         ..SubmitOptions::default()
     };
-    let run = if windows.len() == 1 {
+    let hidden = if windows.len() == 1 && request.self_check {
+        selfcheck::hidden_requests(&request)
+    } else {
+        Vec::new()
+    };
+    let run = if !hidden.is_empty() {
+        let (frames, requests): (Vec<usize>, Vec<GenerateRequest>) = hidden.into_iter().unzip();
+        let receivers = engine.submit_all(requests, options).map_err(submit_error)?;
+        METRICS.windows.inc();
+        Run::Check(Box::new(CheckRun {
+            request,
+            results: vec![None; frames.len()],
+            frames,
+            jobs: receivers
+                .into_iter()
+                .map(ReceiverStream::new)
+                .enumerate()
+                .collect(),
+            started: std::time::Instant::now(),
+            _hold: engine.hold(),
+        }))
+    } else if windows.len() == 1 {
         let events = engine
             .submit_with_options(request, options)
             .map_err(submit_error)?;
         METRICS.windows.inc();
-        Run::Single(events)
+        Run::Single(events, None)
     } else {
         let samples = request.samples;
         let mut run = TimelineRun {
@@ -303,20 +361,67 @@ impl TimelineRun {
     }
 }
 
+/// Waits for every hidden job of the self-check (their stage events are not the
+/// request's), then queues the request's own job with the trust they gave.
+async fn check_done(
+    engine: &EngineHandle,
+    deadline: Deadline,
+    check: &mut CheckRun,
+) -> Result<mpsc::Receiver<JobEvent>, ApiError> {
+    while check.results.iter().any(Option::is_none) {
+        let event = tokio::time::timeout_at(deadline.at, check.jobs.next()).await;
+        match event {
+            Err(_) => {
+                return Err(ApiError::DeadlineExceeded {
+                    after: deadline.budget,
+                })
+            }
+            Ok(None) => return Err(dropped(engine, deadline)),
+            Ok(Some((_, JobEvent::Stage(_)))) => {}
+            Ok(Some((i, JobEvent::Done(result)))) => check.results[i] = Some(result),
+            Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
+        }
+    }
+    let request = GenerateRequest {
+        trust: check.trust(),
+        ..check.request.clone()
+    };
+    let options = SubmitOptions {
+        deadline: Some(deadline.at.into_std()),
+        // part of a request already admitted: not refused halfway
+        continuation: true,
+        ..SubmitOptions::default()
+    };
+    engine
+        .submit_with_options(request, options)
+        .map_err(submit_error)
+}
+
 impl Submitted {
     /// The request's next event. Dropping `self` instead cancels its jobs.
     pub async fn next(&mut self) -> Result<Progress, ApiError> {
         let at = self.deadline.at;
+        if let Run::Check(check) = &mut self.run {
+            let started = check.started;
+            let events = check_done(&self.engine, self.deadline, check.as_mut()).await?;
+            self.run = Run::Single(events, Some(started));
+        }
         let run = match &mut self.run {
-            Run::Single(events) => {
+            Run::Single(events, started) => {
                 return match tokio::time::timeout_at(at, events.recv()).await {
                     Err(_) => Err(self.expired()),
                     Ok(Some(JobEvent::Stage(update))) => Ok(Progress::Stage(update)),
-                    Ok(Some(JobEvent::Done(result))) => Ok(Progress::Done(result)),
+                    Ok(Some(JobEvent::Done(mut result))) => {
+                        if let Some(t0) = started {
+                            result.timings.total_ms = t0.elapsed().as_secs_f64() * 1000.0;
+                        }
+                        Ok(Progress::Done(result))
+                    }
                     Ok(Some(JobEvent::Failed(message))) => Err(failed(&message)),
                     Ok(None) => Err(self.dropped()),
                 };
             }
+            Run::Check(_) => unreachable!("replaced by its request's job above"),
             Run::Timeline(run) => run,
         };
         loop {

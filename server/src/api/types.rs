@@ -29,6 +29,10 @@ pub struct SampleResponse {
     pub joints: Option<Vec<Pose>>,
     pub stages: Vec<StageFrames>,
     pub keyframes: Vec<KeyframeReport>,
+    /// The self-check's trust in the model's motion, 0..=1 (`crate::selfcheck`): the
+    /// motion is the keyframes' interpolation plus this share of the model's difference
+    /// from it; 1 when the check did not run.
+    pub trust: f64,
     /// `[frames][feature_dim]`, de-normalized; present when "features" was asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub features: Option<Vec<Vec<f32>>>,
@@ -170,6 +174,7 @@ impl GenerateResponse {
                             max_joint_error: k.max_joint_error,
                         })
                         .collect(),
+                    trust: s.trust,
                     features: s.features,
                     rotations: if formats.rotations { s.rotations } else { None },
                     bvh,

@@ -33,6 +33,9 @@ pub const FORMATS: [&str; 6] = ["joints", "features", "rotations", "bvh", "glb",
 pub const FILE_FORMATS: [&str; 3] = ["bvh", "glb", "glb_bones"];
 /// Whether the feet are locked when a request does not say (`foot_lock`).
 pub const DEFAULT_FOOT_LOCK: bool = true;
+/// Whether the keyframes check the model (`crate::selfcheck`) when a request does not
+/// say (`self_check`).
+pub const DEFAULT_SELF_CHECK: bool = true;
 /// Longest motion a request may ask for by default, frames (120 s at 20 fps): the
 /// windows of a timeline run one after another, so its cost grows with its length
 /// (`pmg serve --max-request-frames` changes it).
@@ -73,6 +76,11 @@ pub struct GenerateBody {
     /// that is not a boolean is a schema error naming `foot_lock`.
     #[serde(default)]
     pub foot_lock: Option<bool>,
+    /// From 3 keyframes on, check the model on them first (`crate::selfcheck`) and move
+    /// the motion toward their interpolation as far as it missed them; absent or null
+    /// means true. A value that is not a boolean is a schema error naming `self_check`.
+    #[serde(default)]
+    pub self_check: Option<bool>,
 }
 
 #[derive(Debug, Clone, Default, Deserialize)]
@@ -321,6 +329,8 @@ where
             // the files are written from the rotations
             want_rotations: formats.rotations || formats.bvh || formats.glb || formats.glb_bones,
             foot_lock: body.foot_lock.unwrap_or(DEFAULT_FOOT_LOCK),
+            self_check: body.self_check.unwrap_or(DEFAULT_SELF_CHECK),
+            trust: Vec::new(),
         },
         segments,
         windows,
@@ -1124,23 +1134,49 @@ mod tests {
     }
 
     #[test]
-    fn foot_lock_is_a_boolean_defaulting_to_true() {
-        let v = check(GenerateBody {
-            foot_lock: Some(false),
-            ..body()
-        })
-        .unwrap();
-        assert!(!v.request.foot_lock);
+    fn the_switches_are_booleans_defaulting_to_true() {
+        type Field = fn(&GenerateBody) -> Option<bool>;
+        type Value = fn(&GenerateRequest) -> bool;
+        let switches: [(&str, GenerateBody, Field, Value); 2] = [
+            (
+                "foot_lock",
+                GenerateBody {
+                    foot_lock: Some(false),
+                    ..body()
+                },
+                |b| b.foot_lock,
+                |r| r.foot_lock,
+            ),
+            (
+                "self_check",
+                GenerateBody {
+                    self_check: Some(false),
+                    ..body()
+                },
+                |b| b.self_check,
+                |r| r.self_check,
+            ),
+        ];
         let parsed = |json: &str| parse_json(json.as_bytes());
-        let on = parsed(r#"{"text": "a", "frames": 60, "foot_lock": null}"#).unwrap();
-        assert_eq!(on.foot_lock, None);
-        assert!(check(on).unwrap().request.foot_lock);
-        for bad in [r#""yes""#, "1", "[true]"] {
-            let json = format!(r#"{{"text": "a", "frames": 60, "foot_lock": {bad}}}"#);
-            let err = parsed(&json).unwrap_err();
-            assert_eq!(err.kind(), "schema_mismatch", "{bad}: {err:?}");
-            assert_eq!(err.field(), Some("foot_lock"), "{bad}: {err:?}");
-            assert!(err.to_string().contains("expected a boolean"), "{err}");
+        for (name, off, field, value) in switches {
+            assert!(!value(&check(off).unwrap().request), "{name}: false");
+            let on = parsed(&format!(r#"{{"text": "a", "frames": 60, "{name}": null}}"#)).unwrap();
+            assert_eq!(field(&on), None, "{name}");
+            assert!(
+                value(&check(on).unwrap().request),
+                "{name}: null means true"
+            );
+            assert!(
+                value(&check(body()).unwrap().request),
+                "{name}: absent means true"
+            );
+            for bad in [r#""yes""#, "1", "[true]"] {
+                let json = format!(r#"{{"text": "a", "frames": 60, "{name}": {bad}}}"#);
+                let err = parsed(&json).unwrap_err();
+                assert_eq!(err.kind(), "schema_mismatch", "{bad}: {err:?}");
+                assert_eq!(err.field(), Some(name), "{bad}: {err:?}");
+                assert!(err.to_string().contains("expected a boolean"), "{err}");
+            }
         }
     }
 

@@ -588,10 +588,11 @@ impl Job {
         Ok(())
     }
 
-    /// The output stages on the frames of stages `<= k` of a sample's motion so far
-    /// (`k = n_stages`: the whole motion). The placement is the keyframes' transform;
-    /// with none there is one stage, so frame 0 is known and fixes it.
-    fn output_of(&self, final_x: &[f32], k: usize) -> Output {
+    /// The output stages on the frames of stages `<= k` of sample `si`'s motion so far
+    /// (`k = n_stages`: the whole motion), at the sample's trust. The placement is the
+    /// keyframes' transform; with none there is one stage, so frame 0 is known and fixes it.
+    fn output_of(&self, si: usize, k: usize) -> Output {
+        let final_x = &self.samples[si].final_x;
         let mut raw = final_x.to_vec();
         self.bundle.normalizer.denormalize(&mut raw);
         let sof = &self.part.stage_of_frame;
@@ -602,10 +603,18 @@ impl Job {
             &given,
             &known,
             &self.enc.canonical,
-            self.req.foot_lock,
+            output::Stages {
+                foot_lock: self.req.foot_lock,
+                trust: self.trust(si),
+            },
             &self.bundle.manifest.keyframe.contact_height,
             None,
         )
+    }
+
+    /// Sample `si`'s self-check trust (1 when the request carries none).
+    fn trust(&self, si: usize) -> f64 {
+        self.req.trust.get(si).copied().unwrap_or(1.0)
     }
 
     fn finish_stage(&mut self, k: usize) -> Result<(), String> {
@@ -621,7 +630,7 @@ impl Job {
             if let Some(t) = &mut self.trace {
                 t.stage_x0[si].push(s.x.clone());
             }
-            let out = self.output_of(&self.samples[si].final_x, k);
+            let out = self.output_of(si, k);
             let joints = frames.iter().map(|&f| out.joints[f]).collect();
             if k == n_stages {
                 self.samples[si].output = Some(out);
@@ -664,11 +673,11 @@ impl Job {
         let kept: Vec<Option<Output>> = self.samples.iter_mut().map(|s| s.output.take()).collect();
         let norm = &self.bundle.normalizer;
         let mut results = Vec::with_capacity(self.samples.len());
-        for (s, out) in self.samples.iter().zip(kept) {
+        for (si, (s, out)) in self.samples.iter().zip(kept).enumerate() {
             let mut raw = s.final_x.clone();
             norm.denormalize(&mut raw);
             // every frame given (no stage ran): the output stages still make the result
-            let out = out.unwrap_or_else(|| self.output_of(&s.final_x, n_stages));
+            let out = out.unwrap_or_else(|| self.output_of(si, n_stages));
             let joints = out.joints;
             let keyframes = self
                 .req
@@ -690,6 +699,7 @@ impl Job {
                 stage_frames: self.part.stages.clone(),
                 keyframes,
                 features,
+                trust: self.trust(si),
             });
         }
         if let Some(t) = &mut self.trace {

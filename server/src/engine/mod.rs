@@ -782,6 +782,8 @@ impl EngineHandle {
                 want_features: false,
                 want_rotations: false,
                 foot_lock: true,
+                self_check: false,
+                trust: Vec::new(),
             };
             let (job, rx) = self.make_job(req, SubmitOptions::default())?;
             rows_per_job = job.footprint().rows;

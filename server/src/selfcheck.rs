@@ -1,0 +1,325 @@
+//! The keyframes' check on the model (docs/contract.md section 7, step 1's last part;
+//! the Python reference is `models/pmg/selfcheck.py`, docs/default-model.md "Self-check"
+//! has the figures): how far to trust the model's motion on one request.
+//!
+//! On motion like its training data the model beats the keyframes' interpolation by far;
+//! on motion it never saw it is level with it or behind. The caller's keyframes tell
+//! which: each is hidden in turn and the motion generated from the others
+//! ([`hidden_requests`], run by `api::pipeline` before the request's own job); at the
+//! hidden frame the model's pose and the interpolation of the same others are compared
+//! with the given pose, and the least-squares weight `w` in [0, 1] of
+//! `lerp + w (model - lerp)` over the hidden frames ([`trust_of`]) is the trust. The
+//! output stages then move every generated frame by `1 - w` toward the keyframes'
+//! interpolation ([`blend`]), before the skeleton and the foot lock, so the bones stay
+//! rigid, the feet planted and the keyframes met.
+//!
+//! From [`MIN_GIVEN`] keyframes on: with two, hiding one leaves one, and the check would
+//! measure the travel the text asks for from a single pose, not in-betweening. It costs
+//! one job per hidden keyframe beside the request's own, [`MAX_HIDDEN`] at most.
+
+use crate::decode::Joints;
+use crate::motion::JOINTS;
+use crate::request::{GenerateRequest, Keyframe, Pose};
+
+/// Fewest keyframes the check runs on.
+pub const MIN_GIVEN: usize = 3;
+/// Most keyframes hidden (each costs a job): with more, this many spread evenly.
+pub const MAX_HIDDEN: usize = 8;
+
+/// Which of `n` keyframes (by index) the check hides: none below [`MIN_GIVEN`], all up
+/// to [`MAX_HIDDEN`], else [`MAX_HIDDEN`] of them from the first to the last, evenly
+/// spaced (`round(i (n - 1) / (MAX_HIDDEN - 1))`, halves up).
+pub fn hidden_indices(n: usize) -> Vec<usize> {
+    if n < MIN_GIVEN {
+        return Vec::new();
+    }
+    if n <= MAX_HIDDEN {
+        return (0..n).collect();
+    }
+    let m = MAX_HIDDEN - 1;
+    (0..MAX_HIDDEN)
+        .map(|i| (2 * i * (n - 1) + m) / (2 * m))
+        .collect()
+}
+
+/// The seed of the job that hides keyframe `index` (its samples add their index to it,
+/// as every job's do): far from the request's own `seed + sample`.
+pub fn hidden_seed(seed: u64, index: usize) -> u64 {
+    seed.wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(index as u64 + 1))
+}
+
+/// One request per hidden keyframe ([`hidden_indices`]), in keyframe order: the hidden
+/// keyframe's frame, and the request without it (and without the check, the extra
+/// outputs or a trust of its own).
+pub fn hidden_requests(req: &GenerateRequest) -> Vec<(usize, GenerateRequest)> {
+    hidden_indices(req.keyframes.len())
+        .into_iter()
+        .map(|i| {
+            let mut keyframes = req.keyframes.clone();
+            let hidden = keyframes.remove(i);
+            let request = GenerateRequest {
+                keyframes,
+                seed: hidden_seed(req.seed, i),
+                want_features: false,
+                want_rotations: false,
+                self_check: false,
+                trust: Vec::new(),
+                ..req.clone()
+            };
+            (hidden.frame, request)
+        })
+        .collect()
+}
+
+fn to_f64(p: &Pose) -> Joints {
+    std::array::from_fn(|j| [p[j][0] as f64, p[j][1] as f64, p[j][2] as f64])
+}
+
+/// The poses `(frame, pose)`, sorted by frame, linearly interpolated at `t`; held before
+/// the first and after the last.
+fn interpolate(poses: &[(usize, Joints)], t: usize) -> Joints {
+    let (first, last) = (poses[0], poses[poses.len() - 1]);
+    if t <= first.0 {
+        return first.1;
+    }
+    if t >= last.0 {
+        return last.1;
+    }
+    let b = poses.iter().position(|&(f, _)| f >= t).unwrap();
+    let ((fa, a), (fb, pb)) = (poses[b - 1], poses[b]);
+    let u = (t - fa) as f64 / (fb - fa) as f64;
+    std::array::from_fn(|j| std::array::from_fn(|c| a[j][c] + u * (pb[j][c] - a[j][c])))
+}
+
+/// Least-squares `w` of `given ~ lerp + w (model - lerp)` over the hidden poses, clipped
+/// to [0, 1]; 1 where the model equals the interpolation (nothing to weigh).
+pub fn fit_trust(model: &[Joints], lerp: &[Joints], given: &[Joints]) -> f64 {
+    let (mut num, mut den) = (0.0, 0.0);
+    for ((m, l), g) in model.iter().zip(lerp).zip(given) {
+        for j in 0..JOINTS {
+            for c in 0..3 {
+                let d = m[j][c] - l[j][c];
+                num += d * (g[j][c] - l[j][c]);
+                den += d * d;
+            }
+        }
+    }
+    if den < 1e-12 {
+        1.0
+    } else {
+        (num / den).clamp(0.0, 1.0)
+    }
+}
+
+/// The trust of a request with `keyframes` (sorted by frame), from `predicted`: per
+/// hidden frame, the model's pose there when generated from the other keyframes; 1
+/// with none.
+pub fn trust_of(keyframes: &[Keyframe], predicted: &[(usize, Pose)]) -> f64 {
+    let (mut model, mut lerp, mut given) = (Vec::new(), Vec::new(), Vec::new());
+    for (frame, pose) in predicted {
+        let Some(hidden) = keyframes.iter().find(|k| k.frame == *frame) else {
+            continue;
+        };
+        let rest: Vec<(usize, Joints)> = keyframes
+            .iter()
+            .filter(|k| k.frame != *frame)
+            .map(|k| (k.frame, to_f64(&k.joints)))
+            .collect();
+        if rest.is_empty() {
+            continue;
+        }
+        lerp.push(interpolate(&rest, *frame));
+        model.push(to_f64(pose));
+        given.push(to_f64(&hidden.joints));
+    }
+    if model.is_empty() {
+        return 1.0;
+    }
+    fit_trust(&model, &lerp, &given)
+}
+
+/// Known generated frames moved by `1 - w` toward the interpolation of the given
+/// frames' joints (held beyond the ends); given frames and unknown ones unchanged.
+pub fn blend(joints: &mut [Joints], given: &[bool], known: &[bool], w: f64) {
+    if w >= 1.0 {
+        return;
+    }
+    let poses: Vec<(usize, Joints)> = (0..joints.len())
+        .filter(|&t| given[t])
+        .map(|t| (t, joints[t]))
+        .collect();
+    if poses.is_empty() {
+        return;
+    }
+    for t in 0..joints.len() {
+        if known[t] && !given[t] {
+            let l = interpolate(&poses, t);
+            let p = &mut joints[t];
+            for j in 0..JOINTS {
+                for c in 0..3 {
+                    p[j][c] = l[j][c] + w * (p[j][c] - l[j][c]);
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn pose(seed: u64) -> Joints {
+        // a deterministic, irregular pose
+        std::array::from_fn(|j| {
+            std::array::from_fn(|c| {
+                ((seed as f64 + 1.3) * (j as f64 + 0.7) * (c as f64 + 1.9)).sin()
+            })
+        })
+    }
+
+    fn to_f32(p: &Joints) -> Pose {
+        std::array::from_fn(|j| std::array::from_fn(|c| p[j][c] as f32))
+    }
+
+    fn along(p: &Joints, q: &Joints, u: f64) -> Joints {
+        std::array::from_fn(|j| std::array::from_fn(|c| p[j][c] + u * (q[j][c] - p[j][c])))
+    }
+
+    #[test]
+    fn hidden_indices_are_all_up_to_the_cap_then_spread() {
+        assert!(hidden_indices(2).is_empty());
+        assert_eq!(hidden_indices(3), vec![0, 1, 2]);
+        assert_eq!(hidden_indices(8), (0..8).collect::<Vec<_>>());
+        assert_eq!(hidden_indices(9), vec![0, 1, 2, 3, 5, 6, 7, 8]);
+        for n in 9..200 {
+            let h = hidden_indices(n);
+            assert_eq!(h.len(), MAX_HIDDEN);
+            assert_eq!((h[0], h[MAX_HIDDEN - 1]), (0, n - 1));
+            assert!(h.windows(2).all(|w| w[0] < w[1]), "{n}: {h:?}");
+        }
+    }
+
+    #[test]
+    fn hidden_requests_leave_out_one_keyframe_each_with_their_own_seed() {
+        let req = GenerateRequest {
+            text: "a".into(),
+            token_ids: vec![1],
+            frames: 40,
+            keyframes: (0..10)
+                .map(|i| Keyframe {
+                    frame: 4 * i,
+                    joints: to_f32(&pose(i as u64)),
+                })
+                .collect(),
+            stages: 3,
+            steps: 10,
+            guidance: 2.0,
+            seed: 7,
+            samples: 2,
+            want_features: true,
+            want_rotations: true,
+            foot_lock: true,
+            self_check: true,
+            trust: vec![0.5],
+        };
+        let hidden = hidden_requests(&req);
+        let frames: Vec<usize> = hidden.iter().map(|(f, _)| *f).collect();
+        // 10 keyframes: 8 hidden, indices 0, 1, 3, 4, 5, 6, 8, 9
+        assert_eq!(frames, vec![0, 4, 12, 16, 20, 24, 32, 36]);
+        for ((frame, r), i) in hidden.iter().zip(hidden_indices(10)) {
+            assert_eq!(r.keyframes.len(), 9);
+            assert!(r.keyframes.iter().all(|k| k.frame != *frame));
+            assert_eq!(r.seed, hidden_seed(7, i));
+            assert!(!r.self_check && !r.want_features && !r.want_rotations && r.trust.is_empty());
+            assert_eq!((r.samples, r.frames, r.foot_lock), (2, 40, true));
+        }
+        assert!(hidden_requests(&GenerateRequest {
+            keyframes: req.keyframes[..2].to_vec(),
+            ..req.clone()
+        })
+        .is_empty());
+    }
+
+    #[test]
+    fn fit_trust_is_the_least_squares_weight_clipped() {
+        let (l, m) = (pose(1), pose(2));
+        let w = fit_trust(&[m], &[l], &[along(&l, &m, 0.3)]);
+        assert!((w - 0.3).abs() < 1e-12, "{w}");
+        assert_eq!(fit_trust(&[m], &[l], &[along(&l, &m, -1.0)]), 0.0);
+        assert_eq!(fit_trust(&[m], &[l], &[along(&l, &m, 2.0)]), 1.0);
+        assert_eq!(fit_trust(&[l], &[l], &[m]), 1.0);
+    }
+
+    #[test]
+    fn interpolation_is_linear_between_and_held_beyond() {
+        let poses = [(2, pose(1)), (8, pose(2))];
+        assert_eq!(interpolate(&poses, 0), pose(1));
+        assert_eq!(interpolate(&poses, 11), pose(2));
+        let mid = interpolate(&poses, 5);
+        let want = along(&pose(1), &pose(2), 0.5);
+        for j in 0..JOINTS {
+            for c in 0..3 {
+                assert!((mid[j][c] - want[j][c]).abs() < 1e-12);
+            }
+        }
+    }
+
+    #[test]
+    fn trust_of_weighs_the_model_at_the_hidden_frames() {
+        let keyframes: Vec<Keyframe> = [0usize, 6, 12, 18]
+            .iter()
+            .map(|&f| Keyframe {
+                frame: f,
+                joints: to_f32(&pose(f as u64)),
+            })
+            .collect();
+        let rest_lerp = |f: usize| {
+            let rest: Vec<(usize, Joints)> = keyframes
+                .iter()
+                .filter(|k| k.frame != f)
+                .map(|k| (k.frame, to_f64(&k.joints)))
+                .collect();
+            interpolate(&rest, f)
+        };
+        let guess = |u: f64| -> Vec<(usize, Pose)> {
+            keyframes
+                .iter()
+                .map(|k| {
+                    (
+                        k.frame,
+                        to_f32(&along(&rest_lerp(k.frame), &to_f64(&k.joints), u)),
+                    )
+                })
+                .collect()
+        };
+        assert!((trust_of(&keyframes, &guess(1.0)) - 1.0).abs() < 1e-6);
+        assert_eq!(trust_of(&keyframes, &guess(-1.0)), 0.0);
+        assert!((trust_of(&keyframes, &guess(2.0)) - 0.5).abs() < 1e-6);
+        assert_eq!(trust_of(&keyframes, &[]), 1.0);
+    }
+
+    #[test]
+    fn blend_moves_known_generated_frames_toward_the_interpolation() {
+        let orig: Vec<Joints> = (0..10).map(pose).collect();
+        let mut given = vec![false; 10];
+        given[2] = true;
+        given[7] = true;
+        let mut known = vec![true; 10];
+        known[9] = false;
+        let mut j = orig.clone();
+        blend(&mut j, &given, &known, 1.0);
+        assert_eq!(j, orig);
+        blend(&mut j, &given, &known, 0.25);
+        let poses = [(2, orig[2]), (7, orig[7])];
+        for t in 0..10 {
+            if given[t] || !known[t] {
+                assert_eq!(j[t], orig[t]);
+            } else {
+                let want = along(&interpolate(&poses, t), &orig[t], 0.25);
+                for (a, b) in j[t].iter().flatten().zip(want.iter().flatten()) {
+                    assert!((a - b).abs() < 1e-12);
+                }
+            }
+        }
+    }
+}
