@@ -47,7 +47,11 @@ from pmg import evaluate  # noqa: E402
 from pmg.motion import NUM_JOINTS  # noqa: E402
 
 _SIGNATURE = inspect.signature(sampler.sample_with)
-FORMAT = "replay_eval/2"  # 2: the pmg-eval arguments are stored with the calls
+#: 2: the pmg-eval arguments are stored with the calls; 3: pmg-eval runs the self-check
+#: by default (pmg.selfcheck), so a store of format 2 (recorded without it) replays its
+#: recorded arguments with --no-self-check.
+FORMAT = "replay_eval/3"
+_BEFORE_SELF_CHECK = "replay_eval/2"
 #: pmg-eval options that write files (with their value, but --write-manifest): a replay
 #: of the recorded arguments leaves them out, so that it does not overwrite the record's.
 _WRITES = {"--json": 1, "--results": 1, "--figure": 1, "--write-manifest": 0}
@@ -107,6 +111,9 @@ def load_store(path) -> tuple[list[str] | None, list]:
         store = pickle.load(f)
     if isinstance(store, list):  # format 1: the calls only
         return None, store
+    if store.get("format") == _BEFORE_SELF_CHECK:
+        argv = list(store["argv"])
+        return (argv if "--no-self-check" in argv else [*argv, "--no-self-check"]), store["calls"]
     if store.get("format") != FORMAT:
         raise SystemExit(f"replay_eval: {path} is a store of format {store.get('format')!r}, not {FORMAT!r}")
     return list(store["argv"]), store["calls"]

@@ -660,3 +660,20 @@ def test_loo_blend_runs_on_the_tiny_bundle(synth, tmp_path, capsys):
     assert "| joint error (cm) |" in capsys.readouterr().out
     with pytest.raises(SystemExit):
         L.main(["--bundle", str(TINY), "--data", str(synth), "--fixed", "1.5"])
+
+
+def test_replay_eval_replays_a_store_from_before_the_self_check_without_it(tmp_path):
+    """A store of format 2 was recorded before pmg-eval ran the self-check by default: its
+    recorded arguments come back with --no-self-check (once), so its calls still answer."""
+    R = load_script("replay_eval")
+    old = tmp_path / "old.pkl"
+    with open(old, "wb") as f:
+        pickle.dump({"format": "replay_eval/2", "argv": ["--bundle", "B", "--seed", "3"], "calls": []}, f)
+    assert R.load_store(old) == (["--bundle", "B", "--seed", "3", "--no-self-check"], [])
+    with open(old, "wb") as f:
+        pickle.dump({"format": "replay_eval/2", "argv": ["--no-self-check"], "calls": []}, f)
+    assert R.load_store(old) == (["--no-self-check"], [])
+    with open(old, "wb") as f:
+        pickle.dump({"format": "replay_eval/9", "argv": [], "calls": []}, f)
+    with pytest.raises(SystemExit, match="replay_eval/9"):
+        R.load_store(old)
