@@ -55,17 +55,16 @@ pub struct Output {
 
 /// Canonical joints (stages 1-5) of raw (de-normalized) features `[n * 267]`; `given`
 /// marks the given frames, `known` the frames to process (frames outside are 0);
-/// `contact_height` is the bundle's (manifest `keyframe.contact_height`); `trust` the
-/// self-check's (1: the model's motion as it is).
+/// `stages` the request's foot lock and self-check trust; `contact_height` is the
+/// bundle's (manifest `keyframe.contact_height`).
 pub fn canonical_joints(
     raw: &[f32],
     given: &[bool],
     known: &[bool],
-    foot_lock: bool,
+    stages: Stages,
     contact_height: &[f32; 4],
-    trust: f64,
 ) -> Vec<Joints> {
-    canonical(raw, given, known, foot_lock, contact_height, trust).0
+    canonical(raw, given, known, stages, contact_height).0
 }
 
 /// `(canonical joints, offsets)` per frame: [`canonical_joints`] and the skeleton it
@@ -74,14 +73,13 @@ fn canonical(
     raw: &[f32],
     given: &[bool],
     known: &[bool],
-    foot_lock: bool,
+    stages: Stages,
     contact_height: &[f32; 4],
-    trust: f64,
 ) -> (Vec<Joints>, Vec<skeleton::Offsets>) {
     let n = given.len();
     let mut decoded = decode::decode_joints(raw, given, known);
     trust::trust_poses(raw, &mut decoded, given, known);
-    selfcheck::blend(&mut decoded, given, known, trust);
+    selfcheck::blend(&mut decoded, given, known, stages.trust);
     let keyframes: Vec<(usize, Joints)> = (0..n)
         .filter(|&t| given[t])
         .map(|t| (t, decoded[t]))
@@ -94,7 +92,7 @@ fn canonical(
         let rigid: Vec<Joints> = (lo..hi)
             .map(|t| skeleton::rebuild(&decoded[t], &offsets[t]).0)
             .collect();
-        let mut run = if foot_lock {
+        let mut run = if stages.foot_lock {
             let channels: Vec<[f64; 4]> = (lo..hi)
                 .map(|t| {
                     let f = &raw[t * FEATURE_DIM + CONTACTS..t * FEATURE_DIM + CONTACTS + 4];
@@ -166,14 +164,7 @@ pub fn output(
     contact_height: &[f32; 4],
     placement: Option<Canonical>,
 ) -> Output {
-    let (canon, offsets) = canonical(
-        raw,
-        given,
-        known,
-        stages.foot_lock,
-        contact_height,
-        stages.trust,
-    );
+    let (canon, offsets) = canonical(raw, given, known, stages, contact_height);
     let placement = placement.unwrap_or_else(|| {
         // the first frame as the f32 joints it would be returned as
         let first = canon.first().map(|p| to_f64(&to_f32(p)));
