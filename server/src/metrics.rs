@@ -40,6 +40,9 @@ pub struct Metrics {
     /// Windows queued: one per request that fits the model, one per window of a longer
     /// motion (what a request costs the engine, in requests of one window).
     pub windows: IntCounter,
+    /// The self-check's trust of each checked sample (`crate::selfcheck`): how often the
+    /// traffic is motion the model knows (near 1) or not (near 0).
+    pub self_check_trust: Histogram,
 }
 
 fn seconds_buckets() -> Vec<f64> {
@@ -152,6 +155,14 @@ impl Metrics {
             "Windows queued (one per request of one window, one per window of a longer motion)",
         )
         .expect("metric");
+        let self_check_trust = Histogram::with_opts(
+            HistogramOpts::new(
+                "pmg_self_check_trust",
+                "The self-check's trust in the model's motion, per checked sample (0 to 1)",
+            )
+            .buckets(vec![0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9, 0.99]),
+        )
+        .expect("metric");
         for c in [
             Box::new(requests.clone()) as Box<dyn prometheus::core::Collector>,
             Box::new(windows.clone()),
@@ -170,6 +181,7 @@ impl Metrics {
             Box::new(ready.clone()),
             Box::new(unauthorized.clone()),
             Box::new(warmup_seconds.clone()),
+            Box::new(self_check_trust.clone()),
         ] {
             registry.register(c).expect("unique metric names");
         }
@@ -192,6 +204,7 @@ impl Metrics {
             unauthorized,
             warmup_seconds,
             windows,
+            self_check_trust,
         }
     }
 

@@ -730,8 +730,12 @@ async fn the_self_check_runs_from_three_keyframes_and_reports_its_trust() {
     req["keyframes"] = json!(common::golden_keyframes());
     assert_eq!(req["keyframes"].as_array().unwrap().len(), 3);
     req["samples"] = json!(2);
+    let count = |text: &str| common::metric(text, "pmg_self_check_trust_count", &[]);
+    let before = count(&common::metrics_text(addrs).await);
     let (status, _, checked) = generate(addrs, &req).await;
     assert_eq!(status, StatusCode::OK, "{checked}");
+    // one observation per checked sample (other tests share the server: at least)
+    assert!(count(&common::metrics_text(addrs).await) >= before + 2.0);
     req["self_check"] = json!(false);
     let (status, _, plain) = generate(addrs, &req).await;
     assert_eq!(status, StatusCode::OK, "{plain}");

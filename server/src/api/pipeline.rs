@@ -382,8 +382,12 @@ async fn check_done(
             Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
         }
     }
+    let trust = check.trust();
+    for &w in &trust {
+        METRICS.self_check_trust.observe(w);
+    }
     let request = GenerateRequest {
-        trust: check.trust(),
+        trust,
         ..check.request.clone()
     };
     let options = SubmitOptions {
