@@ -199,10 +199,7 @@ def lerp_baseline(n_frames: int, frames, poses) -> np.ndarray:
     """[N, 22, 3]: joint positions linearly interpolated in time between consecutive given
     poses; before the first / after the last given frame the pose is held."""
     f, p = _given(n_frames, frames, poses)
-    t = np.arange(n_frames, dtype=np.float64)
-    flat = p.reshape(len(f), -1)
-    out = np.stack([np.interp(t, f.astype(np.float64), flat[:, k]) for k in range(flat.shape[1])], axis=1)
-    return out.reshape(n_frames, M.NUM_JOINTS, 3).astype(np.float32)
+    return M.interpolate_held(n_frames, f, p).astype(np.float32)
 
 
 def transition_jump(joints, frames) -> tuple[float, int]:

@@ -219,6 +219,19 @@ def rot_y(phi: float | np.ndarray) -> np.ndarray:
     return np.stack([c, z, s, z, o, z, -s, z, c], axis=-1).reshape(phi.shape + (3, 3))
 
 
+def interpolate_held(n_frames: int, frames, values) -> np.ndarray:
+    """[N, ...] float64: ``values`` [K, ...] at ``frames`` (K increasing frame indices),
+    linear per component between consecutive frames and held before the first and after
+    the last (``np.interp`` per component): the keyframes' interpolation of lerp
+    (``pmg.evaluate``) and of the self-check, and the per-frame skeleton's offsets."""
+    f = np.asarray(frames, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    flat = v.reshape(len(f), -1)
+    t = np.arange(n_frames, dtype=np.float64)
+    out = np.stack([np.interp(t, f, flat[:, k]) for k in range(flat.shape[1])], axis=-1)
+    return out.reshape((n_frames,) + v.shape[1:])
+
+
 # ---------------------------------------------------------------------------
 # Facing, IK, FK
 # ---------------------------------------------------------------------------

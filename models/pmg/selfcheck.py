@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from .motion import interpolate_held
+
 #: Fewest given frames the check runs on.
 MIN_GIVEN = 3
 #: Most keyframes hidden (each costs a generation): with more, this many spread evenly.
@@ -49,11 +51,7 @@ def interpolate(n_frames: int, frames, poses) -> np.ndarray:
     the first and after the last."""
     f = np.asarray(frames, np.float64)
     order = np.argsort(f)
-    f = f[order]
-    p = np.asarray(poses, np.float64)[order].reshape(len(f), -1)
-    t = np.arange(n_frames, dtype=np.float64)
-    out = np.stack([np.interp(t, f, p[:, k]) for k in range(p.shape[1])], axis=1)
-    return out.reshape(n_frames, -1, 3)
+    return interpolate_held(n_frames, f[order], np.asarray(poses, np.float64)[order])
 
 
 def fit_trust(model: np.ndarray, lerp: np.ndarray, given: np.ndarray) -> float:

@@ -37,7 +37,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .motion import NUM_JOINTS, PARENTS, REFERENCE_BONE_LENGTHS, _across, _qinv, _qmul, _qrot
+from .motion import NUM_JOINTS, PARENTS, REFERENCE_BONE_LENGTHS, _across, _qinv, _qmul, _qrot, interpolate_held
 
 # (w, x, y, z) products, conjugates and rotations are pmg.motion's (HumanML3D's own code)
 qmul, qconj, qrot = _qmul, _qinv, _qrot
@@ -239,11 +239,8 @@ def frame_offsets(n_frames: int, keyframes: list[tuple[int, np.ndarray]]) -> np.
     none. ``keyframes``: (frame, joints [22, 3]) in frame order."""
     if not keyframes:
         return np.broadcast_to(REFERENCE_SKELETON, (n_frames, NUM_JOINTS, 3)).copy()
-    frames = np.array([f for f, _ in keyframes], dtype=np.float64)
-    offs = np.stack([skeleton_offsets(j) for _, j in keyframes]).reshape(len(keyframes), -1)
-    t = np.arange(n_frames, dtype=np.float64)
-    out = np.stack([np.interp(t, frames, offs[:, i]) for i in range(offs.shape[1])], axis=-1)
-    return out.reshape(n_frames, NUM_JOINTS, 3)
+    offsets = np.stack([skeleton_offsets(j) for _, j in keyframes])
+    return interpolate_held(n_frames, [f for f, _ in keyframes], offsets)
 
 
 def bone_lengths(offsets: np.ndarray) -> np.ndarray:

@@ -36,6 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pmg import evaluate as E  # noqa: E402
+from pmg import selfcheck  # noqa: E402
 
 FLAT = np.array([1.0, 0.0, 1.0])  # the root's XZ
 
@@ -43,16 +44,6 @@ FLAT = np.array([1.0, 0.0, 1.0])  # the root's XZ
 def root_path(joints: np.ndarray) -> np.ndarray:
     """[..., 22, 3]: every joint moved by the root's XZ only (the path part of a motion)."""
     return np.broadcast_to(joints[..., :1, :] * FLAT, joints.shape)
-
-
-def fit_weight(model: np.ndarray, lerp: np.ndarray, real: np.ndarray) -> float:
-    """Least-squares w of ``real ~ lerp + w (model - lerp)``, clipped to [0, 1]; 1 where the
-    model does not differ from lerp (nothing to weigh)."""
-    d = (np.asarray(model, np.float64) - lerp).reshape(-1)
-    den = float(d @ d)
-    if den < 1e-12:
-        return 1.0
-    return float(np.clip(d @ (np.asarray(real, np.float64) - lerp).reshape(-1) / den, 0.0, 1.0))
 
 
 def blend(model: np.ndarray, lerp: np.ndarray, w_path: float, w_pose: float) -> np.ndarray:
@@ -68,9 +59,9 @@ def weights(hidden: list[tuple[np.ndarray, np.ndarray, np.ndarray]]) -> dict[str
     if not hidden:
         return {"one": 1.0, "path": 1.0, "pose": 1.0}
     m, l, r = (np.stack(x) for x in zip(*hidden))
-    return {"one": fit_weight(m, l, r),
-            "path": fit_weight(root_path(m), root_path(l), root_path(r)),
-            "pose": fit_weight(m - root_path(m), l - root_path(l), r - root_path(r))}
+    return {"one": selfcheck.fit_trust(m, l, r),
+            "path": selfcheck.fit_trust(root_path(m), root_path(l), root_path(r)),
+            "pose": selfcheck.fit_trust(m - root_path(m), l - root_path(l), r - root_path(r))}
 
 
 def run(model: E.EvalModel, data: str, seeds: list[int], n_clips: int, placement: str,

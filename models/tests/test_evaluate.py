@@ -610,10 +610,10 @@ def test_loo_blend_fits_the_trust_the_hidden_frames_earn():
     L = load_script("loo_blend")
     rng = np.random.default_rng(0)
     lerp, model = rng.normal(size=(2, 3, 22, 3))
-    assert L.fit_weight(model, lerp, lerp + 0.3 * (model - lerp)) == pytest.approx(0.3)
-    assert L.fit_weight(model, lerp, lerp - (model - lerp)) == 0.0  # the model points away from the truth
-    assert L.fit_weight(model, lerp, model + 2 * (model - lerp)) == 1.0
-    assert L.fit_weight(lerp, lerp, model) == 1.0  # nothing to weigh
+    assert L.selfcheck.fit_trust(model, lerp, lerp + 0.3 * (model - lerp)) == pytest.approx(0.3)
+    assert L.selfcheck.fit_trust(model, lerp, lerp - (model - lerp)) == 0.0  # the model points away from the truth
+    assert L.selfcheck.fit_trust(model, lerp, model + 2 * (model - lerp)) == 1.0
+    assert L.selfcheck.fit_trust(lerp, lerp, model) == 1.0  # nothing to weigh
     # the real motion is lerp moved along the model's root path; a model with that path and
     # a pose off by noise (nothing in the root's XZ) earns the path's trust, not the pose's
     real = lerp + L.root_path(model) - L.root_path(lerp)

@@ -329,6 +329,32 @@ pub fn joints_from_raw(f: &[f32]) -> [[f64; 3]; JOINTS] {
     out
 }
 
+/// Values per joint (`points`: `(frame, value)` in increasing frame order, at least one)
+/// at frame `t`: linear per component between consecutive points, held before the first
+/// and after the last (numpy's `interp`, whose arithmetic it follows). The per-frame
+/// skeleton's offsets and the self-check's interpolation of the keyframes.
+pub fn interpolate_held(points: &[(f64, [[f64; 3]; JOINTS])], t: f64) -> [[f64; 3]; JOINTS] {
+    let (first, last) = (&points[0], &points[points.len() - 1]);
+    if t <= first.0 {
+        return first.1;
+    }
+    if t >= last.0 {
+        return last.1;
+    }
+    // the segment fa <= t < fb
+    let i = points.iter().rposition(|(f, _)| *f <= t).unwrap_or(0);
+    let ((fa, a), (fb, b)) = (&points[i], &points[i + 1]);
+    if *fa == t {
+        return *a;
+    }
+    std::array::from_fn(|j| {
+        std::array::from_fn(|k| {
+            let slope = (b[j][k] - a[j][k]) / (fb - fa);
+            slope * (t - fa) + a[j][k]
+        })
+    })
+}
+
 /// Largest joint distance (metres) between two poses.
 pub fn max_joint_error(a: &Pose, b: &Pose) -> f32 {
     a.iter()

@@ -18,7 +18,7 @@
 //! one job per hidden keyframe beside the request's own, [`MAX_HIDDEN`] at most.
 
 use crate::decode::Joints;
-use crate::motion::JOINTS;
+use crate::motion::{self, JOINTS};
 use crate::request::{GenerateRequest, Keyframe, Pose};
 
 /// Fewest keyframes the check runs on.
@@ -75,22 +75,6 @@ fn to_f64(p: &Pose) -> Joints {
     std::array::from_fn(|j| [p[j][0] as f64, p[j][1] as f64, p[j][2] as f64])
 }
 
-/// The poses `(frame, pose)`, sorted by frame, linearly interpolated at `t`; held before
-/// the first and after the last.
-fn interpolate(poses: &[(usize, Joints)], t: usize) -> Joints {
-    let (first, last) = (poses[0], poses[poses.len() - 1]);
-    if t <= first.0 {
-        return first.1;
-    }
-    if t >= last.0 {
-        return last.1;
-    }
-    let b = poses.iter().position(|&(f, _)| f >= t).unwrap();
-    let ((fa, a), (fb, pb)) = (poses[b - 1], poses[b]);
-    let u = (t - fa) as f64 / (fb - fa) as f64;
-    std::array::from_fn(|j| std::array::from_fn(|c| a[j][c] + u * (pb[j][c] - a[j][c])))
-}
-
 /// Least-squares `w` of `given ~ lerp + w (model - lerp)` over the hidden poses, clipped
 /// to [0, 1]; 1 where the model equals the interpolation (nothing to weigh).
 pub fn fit_trust(model: &[Joints], lerp: &[Joints], given: &[Joints]) -> f64 {
@@ -120,15 +104,15 @@ pub fn trust_of(keyframes: &[Keyframe], predicted: &[(usize, Pose)]) -> f64 {
         let Some(hidden) = keyframes.iter().find(|k| k.frame == *frame) else {
             continue;
         };
-        let rest: Vec<(usize, Joints)> = keyframes
+        let rest: Vec<(f64, Joints)> = keyframes
             .iter()
             .filter(|k| k.frame != *frame)
-            .map(|k| (k.frame, to_f64(&k.joints)))
+            .map(|k| (k.frame as f64, to_f64(&k.joints)))
             .collect();
         if rest.is_empty() {
             continue;
         }
-        lerp.push(interpolate(&rest, *frame));
+        lerp.push(motion::interpolate_held(&rest, *frame as f64));
         model.push(to_f64(pose));
         given.push(to_f64(&hidden.joints));
     }
@@ -144,16 +128,16 @@ pub fn blend(joints: &mut [Joints], given: &[bool], known: &[bool], w: f64) {
     if w >= 1.0 {
         return;
     }
-    let poses: Vec<(usize, Joints)> = (0..joints.len())
+    let poses: Vec<(f64, Joints)> = (0..joints.len())
         .filter(|&t| given[t])
-        .map(|t| (t, joints[t]))
+        .map(|t| (t as f64, joints[t]))
         .collect();
     if poses.is_empty() {
         return;
     }
     for t in 0..joints.len() {
         if known[t] && !given[t] {
-            let l = interpolate(&poses, t);
+            let l = motion::interpolate_held(&poses, t as f64);
             let p = &mut joints[t];
             for j in 0..JOINTS {
                 for c in 0..3 {
@@ -252,10 +236,10 @@ mod tests {
 
     #[test]
     fn interpolation_is_linear_between_and_held_beyond() {
-        let poses = [(2, pose(1)), (8, pose(2))];
-        assert_eq!(interpolate(&poses, 0), pose(1));
-        assert_eq!(interpolate(&poses, 11), pose(2));
-        let mid = interpolate(&poses, 5);
+        let poses = [(2.0, pose(1)), (8.0, pose(2))];
+        assert_eq!(motion::interpolate_held(&poses, 0.0), pose(1));
+        assert_eq!(motion::interpolate_held(&poses, 11.0), pose(2));
+        let mid = motion::interpolate_held(&poses, 5.0);
         let want = along(&pose(1), &pose(2), 0.5);
         for j in 0..JOINTS {
             for c in 0..3 {
@@ -274,12 +258,12 @@ mod tests {
             })
             .collect();
         let rest_lerp = |f: usize| {
-            let rest: Vec<(usize, Joints)> = keyframes
+            let rest: Vec<(f64, Joints)> = keyframes
                 .iter()
                 .filter(|k| k.frame != f)
-                .map(|k| (k.frame, to_f64(&k.joints)))
+                .map(|k| (k.frame as f64, to_f64(&k.joints)))
                 .collect();
-            interpolate(&rest, f)
+            motion::interpolate_held(&rest, f as f64)
         };
         let guess = |u: f64| -> Vec<(usize, Pose)> {
             keyframes
@@ -310,12 +294,12 @@ mod tests {
         blend(&mut j, &given, &known, 1.0);
         assert_eq!(j, orig);
         blend(&mut j, &given, &known, 0.25);
-        let poses = [(2, orig[2]), (7, orig[7])];
+        let poses = [(2.0, orig[2]), (7.0, orig[7])];
         for t in 0..10 {
             if given[t] || !known[t] {
                 assert_eq!(j[t], orig[t]);
             } else {
-                let want = along(&interpolate(&poses, t), &orig[t], 0.25);
+                let want = along(&motion::interpolate_held(&poses, t as f64), &orig[t], 0.25);
                 for (a, b) in j[t].iter().flatten().zip(want.iter().flatten()) {
                     assert!((a - b).abs() < 1e-12);
                 }

@@ -426,29 +426,8 @@ pub fn frame_offsets(n: usize, keyframes: &[(usize, Joints)]) -> Vec<Offsets> {
         .iter()
         .map(|(f, p)| (*f as f64, skeleton_offsets(p)))
         .collect();
-    let (first, last) = (&offs[0], &offs[offs.len() - 1]);
     (0..n)
-        .map(|t| {
-            let t = t as f64;
-            if t <= first.0 {
-                return first.1;
-            }
-            if t >= last.0 {
-                return last.1;
-            }
-            // the segment fa <= t < fb
-            let i = offs.iter().rposition(|(f, _)| *f <= t).unwrap_or(0);
-            let ((fa, a), (fb, b)) = (&offs[i], &offs[i + 1]);
-            if *fa == t {
-                return *a;
-            }
-            std::array::from_fn(|j| {
-                std::array::from_fn(|k| {
-                    let slope = (b[j][k] - a[j][k]) / (fb - fa);
-                    slope * (t - fa) + a[j][k]
-                })
-            })
-        })
+        .map(|t| motion::interpolate_held(&offs, t as f64))
         .collect()
 }
 
