@@ -4,9 +4,10 @@ On motion like its training data the model beats the keyframes' interpolation by
 motion it never saw it is level with it or behind (docs/default-model.md, "Self-check").
 The caller's keyframes can tell which of the two a request is: hide each in turn, generate
 from the others, and compare, at the hidden frame, the model's pose and the interpolation
-of the same others with the given pose. The least-squares weight ``w`` in [0, 1] of
-``lerp + w (model - lerp)`` over the hidden frames (:func:`fit_trust`) is the trust the
-keyframes give the model. The output stages then move every generated frame by ``1 - w``
+of the same others with the given pose. The least-squares weight ``w`` of
+``lerp + w (model - lerp)`` over the hidden frames, shrunk toward an even blend as far as
+the hidden frames disagree on it and clipped to [0, 1] (:func:`fit_trust`), is the trust
+the keyframes give the model. The output stages then move every generated frame by ``1 - w``
 toward the keyframes' interpolation (:func:`blend`), before the skeleton and the foot lock,
 so the bones stay rigid and the feet planted, and the keyframes are met as before.
 
@@ -25,6 +26,11 @@ from .motion import interpolate_held
 MIN_GIVEN = 3
 #: Most keyframes hidden (each costs a generation): with more, this many spread evenly.
 MAX_HIDDEN = 8
+#: The trust's prior (:func:`fit_trust`): before the keyframes say anything, the model and
+#: the interpolation are as good as each other, and their even blend beats both.
+PRIOR = 0.5
+#: ... and its standard deviation: wider than a uniform weight in [0, 1] (0.29).
+PRIOR_SD = 0.4
 
 
 def hidden_indices(n: int) -> list[int]:
@@ -54,15 +60,36 @@ def interpolate(n_frames: int, frames, poses) -> np.ndarray:
     return interpolate_held(n_frames, f[order], np.asarray(poses, np.float64)[order])
 
 
-def fit_trust(model: np.ndarray, lerp: np.ndarray, given: np.ndarray) -> float:
-    """Least-squares ``w`` of ``given ~ lerp + w (model - lerp)`` over the hidden poses
-    (arrays [H, 22, 3]), clipped to [0, 1]; 1 where the model equals the interpolation
-    (nothing to weigh)."""
-    d = (np.asarray(model, np.float64) - lerp).reshape(-1)
+def _weight(d: np.ndarray, y: np.ndarray) -> float:
+    """The least-squares ``w`` of ``y ~ w d`` (flat arrays), unclipped; 1 where ``d`` is 0."""
     den = float(d @ d)
-    if den < 1e-12:
+    return 1.0 if den < 1e-12 else float(d @ y) / den
+
+
+def fit_trust(model: np.ndarray, lerp: np.ndarray, given: np.ndarray) -> float:
+    """The trust of the hidden poses (arrays [H, 22, 3]): the least-squares ``w`` of
+    ``given ~ lerp + w (model - lerp)``, shrunk toward :data:`PRIOR` as far as the hidden
+    frames disagree on it, clipped to [0, 1]; 1 where the model equals the interpolation
+    (nothing to weigh).
+
+    The shrink is the posterior mean of a normal prior ``N(PRIOR, PRIOR_SD^2)`` and the
+    fit's normal likelihood, whose variance ``s^2`` is the fit's jackknife variance over
+    the hidden frames (each left out in turn): ``w + (PRIOR - w) s^2 / (PRIOR_SD^2 +
+    s^2)``. Hidden frames that agree keep their fit; a fit that rests on one frame's luck
+    moves toward the even blend. With one hidden frame there is no variance: the fit as
+    it is."""
+    model, lerp, given = (np.asarray(a, np.float64) for a in (model, lerp, given))
+    h = len(model)
+    d = (model - lerp).reshape(h, -1)
+    y = (given - lerp).reshape(h, -1)
+    if float(np.sum(d * d)) < 1e-12:
         return 1.0
-    return float(np.clip(d @ (np.asarray(given, np.float64) - lerp).reshape(-1) / den, 0.0, 1.0))
+    w = _weight(d.reshape(-1), y.reshape(-1))
+    if h >= 2:
+        loo = np.array([_weight(np.delete(d, i, 0).reshape(-1), np.delete(y, i, 0).reshape(-1)) for i in range(h)])
+        s2 = (h - 1) / h * float(np.sum((loo - loo.mean()) ** 2))
+        w += (PRIOR - w) * s2 / (PRIOR_SD ** 2 + s2)
+    return float(np.clip(w, 0.0, 1.0))
 
 
 def trust_of(n_frames: int, keyframes: list, predicted: dict[int, np.ndarray]) -> float:

@@ -5,9 +5,10 @@ On motion like its training data the model beats interpolation by far; on motion
 saw (HumanML3D's clip 012314) it is level with it, or a little behind. A per-request
 answer would be to ask the keyframes: hide each given frame in turn, generate from the
 others, and compare, at the hidden frame, the model's pose and lerp's (from the same
-others) with the real one. The least-squares weight ``w`` in [0, 1] of
-``lerp + w (model - lerp)`` over the hidden frames is the trust the keyframes earn, and the
-returned motion is that blend of the full run and lerp. Both terms pass through every
+others) with the real one. The weight ``w`` of ``lerp + w (model - lerp)`` over the
+hidden frames that ``pmg.selfcheck.fit_trust`` fits (least squares, shrunk toward 0.5 as
+far as the hidden frames disagree, clipped to [0, 1]) is the trust the keyframes earn, and
+the returned motion is that blend of the full run and lerp. Both terms pass through every
 keyframe, so the blend does too. Two forms are measured:
 
 - ``loo_one``: one weight for the whole body;
@@ -162,6 +163,7 @@ def main(argv: list[str] | None = None) -> int:
     if a.seeds < 1 or a.clips < 1:
         p.error("--seeds and --clips: at least 1")
     model = E.load_model(bundle=a.bundle, threads=a.threads)
+    model.self_check = False  # the model's own motion: this script is the check, done here
     log = (lambda s: None) if a.quiet else (lambda s: print(s, file=sys.stderr, flush=True))
     res = score(run(model, a.data, list(range(a.seeds)), a.clips, a.placement, counts, log), fixed)
     print(render(res))

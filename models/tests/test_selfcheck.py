@@ -57,6 +57,26 @@ def test_fit_trust_is_the_least_squares_weight_clipped():
     assert S.fit_trust(lerp, lerp, model) == 1.0  # the model is the interpolation: nothing to weigh
 
 
+def test_fit_trust_shrinks_toward_the_prior_as_far_as_the_hidden_frames_disagree():
+    """Two hidden frames of the same size whose own weights are u and v: the fit is their
+    mean, the left-out fits are v and u, the jackknife variance (u - v)^2 / 4."""
+    lerp, model = _poses(2, 1)
+    two = np.stack([model, model]), np.stack([lerp, lerp])
+
+    def fit(u, v):
+        return S.fit_trust(*two, np.stack([lerp + u * (model - lerp), lerp + v * (model - lerp)]))
+
+    def expected(u, v):
+        w, s2 = (u + v) / 2, (u - v) ** 2 / 4
+        return float(np.clip(w + (S.PRIOR - w) * s2 / (S.PRIOR_SD ** 2 + s2), 0, 1))
+
+    assert fit(0.3, 0.3) == pytest.approx(0.3)  # they agree: the fit as it is
+    assert fit(0.6, 1.0) == pytest.approx(0.74)  # 0.8 + (0.5 - 0.8) 0.04 / (0.16 + 0.04)
+    for u, v in ((0.6, 1.0), (-0.6, 2.2), (0.0, 1.0), (1.4, 2.2), (-1.0, 0.2)):
+        assert fit(u, v) == pytest.approx(expected(u, v))
+    assert fit(-0.6, 2.2) < fit(0.6, 1.0) < 0.8  # the more they disagree, the nearer the prior
+
+
 def test_trust_of_weighs_the_model_at_the_hidden_frames():
     """Keyframes on a curve: a model that predicts each hidden pose exactly earns 1; one
     that points away from the truth earns 0; one halfway toward it earns 1 (the weight is

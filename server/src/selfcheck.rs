@@ -7,8 +7,9 @@
 //! which: each is hidden in turn and the motion generated from the others
 //! ([`hidden_requests`], run by `api::pipeline` before the request's own job); at the
 //! hidden frame the model's pose and the interpolation of the same others are compared
-//! with the given pose, and the least-squares weight `w` in [0, 1] of
-//! `lerp + w (model - lerp)` over the hidden frames ([`trust_of`]) is the trust. The
+//! with the given pose, and the least-squares weight `w` of `lerp + w (model - lerp)`
+//! over the hidden frames, shrunk toward an even blend as far as the hidden frames
+//! disagree on it and clipped to [0, 1] ([`fit_trust`]), is the trust. The
 //! output stages then move every generated frame by `1 - w` toward the keyframes'
 //! interpolation ([`blend`]), before the skeleton and the foot lock, so the bones stay
 //! rigid, the feet planted and the keyframes met.
@@ -25,6 +26,11 @@ use crate::request::{GenerateRequest, Keyframe, Pose};
 pub const MIN_GIVEN: usize = 3;
 /// Most keyframes hidden (each costs a job): with more, this many spread evenly.
 pub const MAX_HIDDEN: usize = 8;
+/// The trust's prior ([`fit_trust`]): before the keyframes say anything, the model and
+/// the interpolation are as good as each other, and their even blend beats both.
+pub const PRIOR: f64 = 0.5;
+/// ... and its standard deviation: wider than a uniform weight in [0, 1] (0.29).
+pub const PRIOR_SD: f64 = 0.4;
 
 /// Which of `n` keyframes (by index) the check hides: none below [`MIN_GIVEN`], all up
 /// to [`MAX_HIDDEN`], else [`MAX_HIDDEN`] of them from the first to the last, evenly
@@ -75,24 +81,60 @@ fn to_f64(p: &Pose) -> Joints {
     std::array::from_fn(|j| [p[j][0] as f64, p[j][1] as f64, p[j][2] as f64])
 }
 
-/// Least-squares `w` of `given ~ lerp + w (model - lerp)` over the hidden poses, clipped
-/// to [0, 1]; 1 where the model equals the interpolation (nothing to weigh).
-pub fn fit_trust(model: &[Joints], lerp: &[Joints], given: &[Joints]) -> f64 {
-    let (mut num, mut den) = (0.0, 0.0);
-    for ((m, l), g) in model.iter().zip(lerp).zip(given) {
-        for j in 0..JOINTS {
-            for c in 0..3 {
-                let d = m[j][c] - l[j][c];
-                num += d * (g[j][c] - l[j][c]);
-                den += d * d;
-            }
-        }
-    }
+/// The least-squares `w` of `y ~ w d` from the sums `(sum d y, sum d^2)`, unclipped; 1
+/// where `d` is 0.
+fn weight((num, den): (f64, f64)) -> f64 {
     if den < 1e-12 {
         1.0
     } else {
-        (num / den).clamp(0.0, 1.0)
+        num / den
     }
+}
+
+/// The trust of the hidden poses: the least-squares `w` of
+/// `given ~ lerp + w (model - lerp)`, shrunk toward [`PRIOR`] as far as the hidden frames
+/// disagree on it, clipped to [0, 1]; 1 where the model equals the interpolation
+/// (nothing to weigh). The shrink is the posterior mean of a normal prior
+/// `N(PRIOR, PRIOR_SD^2)` and the fit, whose variance `s^2` is its jackknife variance
+/// over the hidden frames (each left out in turn): `w + (PRIOR - w) s^2 / (PRIOR_SD^2 +
+/// s^2)`. With one hidden frame there is no variance: the fit as it is.
+pub fn fit_trust(model: &[Joints], lerp: &[Joints], given: &[Joints]) -> f64 {
+    // Per hidden frame: (sum d y, sum d^2), d = model - lerp, y = given - lerp.
+    let sums: Vec<(f64, f64)> = model
+        .iter()
+        .zip(lerp)
+        .zip(given)
+        .map(|((m, l), g)| {
+            let (mut num, mut den) = (0.0, 0.0);
+            for j in 0..JOINTS {
+                for c in 0..3 {
+                    let d = m[j][c] - l[j][c];
+                    num += d * (g[j][c] - l[j][c]);
+                    den += d * d;
+                }
+            }
+            (num, den)
+        })
+        .collect();
+    let total = |skip: Option<usize>| {
+        sums.iter()
+            .enumerate()
+            .filter(|(i, _)| Some(*i) != skip)
+            .fold((0.0, 0.0), |(n, d), (_, s)| (n + s.0, d + s.1))
+    };
+    let all = total(None);
+    if all.1 < 1e-12 {
+        return 1.0;
+    }
+    let mut w = weight(all);
+    let h = sums.len();
+    if h >= 2 {
+        let loo: Vec<f64> = (0..h).map(|i| weight(total(Some(i)))).collect();
+        let mean = loo.iter().sum::<f64>() / h as f64;
+        let s2 = (h - 1) as f64 / h as f64 * loo.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>();
+        w += (PRIOR - w) * s2 / (PRIOR_SD * PRIOR_SD + s2);
+    }
+    w.clamp(0.0, 1.0)
 }
 
 /// The trust of a request with `keyframes` (sorted by frame), from `predicted`: per
@@ -232,6 +274,24 @@ mod tests {
         assert_eq!(fit_trust(&[m], &[l], &[along(&l, &m, -1.0)]), 0.0);
         assert_eq!(fit_trust(&[m], &[l], &[along(&l, &m, 2.0)]), 1.0);
         assert_eq!(fit_trust(&[l], &[l], &[m]), 1.0);
+    }
+
+    #[test]
+    fn fit_trust_shrinks_toward_the_prior_as_far_as_the_hidden_frames_disagree() {
+        let (l, m) = (pose(1), pose(2));
+        // Two hidden frames that agree on 0.3: no variance, the fit as it is.
+        let agree = fit_trust(&[m, m], &[l, l], &[along(&l, &m, 0.3), along(&l, &m, 0.3)]);
+        assert!((agree - 0.3).abs() < 1e-12, "{agree}");
+        // 0.6 and 1.0 of the same size: the fit 0.8, left-out fits 1.0 and 0.6, jackknife
+        // variance 1/2 (0.04 + 0.04) = 0.04, so 0.8 + (0.5 - 0.8) 0.04 / (0.16 + 0.04).
+        let split = fit_trust(&[m, m], &[l, l], &[along(&l, &m, 0.6), along(&l, &m, 1.0)]);
+        assert!((split - 0.74).abs() < 1e-12, "{split}");
+        // Shrunk before the clip: 1.4 and 2.2 (fit 1.8, variance 0.16) give 1.8 - 1.3 / 2.
+        let high = fit_trust(&[m, m], &[l, l], &[along(&l, &m, 1.4), along(&l, &m, 2.2)]);
+        assert_eq!(high, 1.0);
+        let wide = fit_trust(&[m, m], &[l, l], &[along(&l, &m, -0.6), along(&l, &m, 2.2)]);
+        // fit 0.8, left-out fits 2.2 and -0.6, variance 1/2 (1.96 + 1.96) = 1.96.
+        assert!((wide - (0.8 - 0.3 * 1.96 / (0.16 + 1.96))).abs() < 1e-12, "{wide}");
     }
 
     #[test]
