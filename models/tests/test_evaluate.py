@@ -677,3 +677,26 @@ def test_replay_eval_replays_a_store_from_before_the_self_check_without_it(tmp_p
         pickle.dump({"format": "replay_eval/9", "argv": [], "calls": []}, f)
     with pytest.raises(SystemExit, match="replay_eval/9"):
         R.load_store(old)
+
+
+def test_stage_costs_runs_the_shipped_output_stages_one_at_a_time():
+    """scripts/stage_costs.py: its last stage is pmg.output's canonical joints at the same
+    trust (so its per-stage figures decompose what ships); at trust 0 the motion before
+    the skeleton is the given frames' interpolation."""
+    from pmg import selfcheck
+    from pmg.output import canonical_joints
+
+    S = load_script("stage_costs")
+    b = load_bundle(TINY)
+    gdir = TINY / "golden"
+    case = next(c for c in json.loads((gdir / "cases.json").read_text())["cases"] if len(c["keyframes"]) >= 2)
+    raw = np.load(gdir / case["files"]["features"]).astype(np.float64) * b.std + b.mean
+    given = np.load(gdir / case["files"]["stage_of_frame"]) == 0
+    for w in (0.0, 0.4, 1.0):
+        cols = S.stage_by_stage(raw, given, w, b.contact_height)
+        want = canonical_joints(raw, given, contact_height=b.contact_height, trust_weight=w)
+        np.testing.assert_allclose(cols["floor"], want, atol=1e-12)
+        assert list(cols) == ["blend", "skeleton", "lock", "swings", "floor", "floor_only"]
+    blend = S.stage_by_stage(raw, given, 0.0, b.contact_height)["blend"]
+    frames = np.nonzero(given)[0]
+    np.testing.assert_allclose(blend, selfcheck.interpolate(len(raw), frames, blend[frames]), atol=1e-12)
