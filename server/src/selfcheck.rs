@@ -131,7 +131,8 @@ pub fn fit_trust(model: &[Joints], lerp: &[Joints], given: &[Joints]) -> f64 {
     if h >= 2 {
         let loo: Vec<f64> = (0..h).map(|i| weight(total(Some(i)))).collect();
         let mean = loo.iter().sum::<f64>() / h as f64;
-        let s2 = (h - 1) as f64 / h as f64 * loo.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>();
+        let s2 =
+            (h - 1) as f64 / h as f64 * loo.iter().map(|x| (x - mean) * (x - mean)).sum::<f64>();
         w += (PRIOR - w) * s2 / (PRIOR_SD * PRIOR_SD + s2);
     }
     w.clamp(0.0, 1.0)
@@ -291,7 +292,10 @@ mod tests {
         assert_eq!(high, 1.0);
         let wide = fit_trust(&[m, m], &[l, l], &[along(&l, &m, -0.6), along(&l, &m, 2.2)]);
         // fit 0.8, left-out fits 2.2 and -0.6, variance 1/2 (1.96 + 1.96) = 1.96.
-        assert!((wide - (0.8 - 0.3 * 1.96 / (0.16 + 1.96))).abs() < 1e-12, "{wide}");
+        assert!(
+            (wide - (0.8 - 0.3 * 1.96 / (0.16 + 1.96))).abs() < 1e-12,
+            "{wide}"
+        );
     }
 
     #[test]
