@@ -48,25 +48,44 @@ def canonical_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | Non
     return _canonical(raw, given, known, foot_lock, contact_height, trust_weight)[0]
 
 
+def decoded_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray, trust_weight: float = 1.0) -> np.ndarray:
+    """Stage 1: canonical joints [N, 22, 3] decoded from raw features [N, 267] (float64),
+    the poses given way to the keyframes' (``pmg.trust``) and moved by the self-check's
+    ``trust_weight``."""
+    decoded = trust.trust_poses(raw, decode.decode_joints(raw, given, known), given, known)
+    return selfcheck.blend(decoded, given, known, trust_weight)
+
+
+def run_stages(decoded: np.ndarray, channels: np.ndarray, given: np.ndarray, offsets: np.ndarray, level: float,
+               foot_lock: bool, contact_height) -> dict[str, np.ndarray]:
+    """Stages 2-4 on one run of known frames: the joints after each, in order
+    (``skeleton``, with ``foot_lock`` also ``lock`` and ``swings``, then ``floor``, the
+    run's output). ``channels`` [n, 4] the raw contact channels, ``offsets`` [n, 22, 3]
+    the run's skeleton, ``level`` the floor (``pmg.floor.floor_level``)."""
+    lengths = skeleton.bone_lengths(offsets)
+    out = {"skeleton": skeleton.rebuild(decoded, offsets)[0]}
+    p = out["skeleton"]
+    if foot_lock:
+        contact = footlock.contacts(channels, p, level, contact_height)
+        p = out["lock"] = footlock.lock_feet(p, contact, given, lengths)
+        p = out["swings"] = footlock.lift_swings(p, channels, given, lengths, level)
+    out["floor"] = floor.plant(floor.lift(p, given, level), given, level, lengths)
+    return out
+
+
 def _canonical(raw, given, known, foot_lock, contact_height, trust_weight=1.0) -> tuple[np.ndarray, np.ndarray]:
     """(canonical joints [N, 22, 3], offsets [N, 22, 3]), float64."""
     raw = np.asarray(raw, dtype=np.float64)
     n = len(raw)
     given = np.asarray(given, dtype=bool).reshape(n)
     known = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
-    decoded = trust.trust_poses(raw, decode.decode_joints(raw, given, known), given, known)
-    decoded = selfcheck.blend(decoded, given, known, trust_weight)
+    decoded = decoded_joints(raw, given, known, trust_weight)
     offsets = skeleton.frame_offsets(n, [(int(f), decoded[f]) for f in np.nonzero(given)[0]])
-    lengths = skeleton.bone_lengths(offsets)
     level = floor.floor_level(decoded[given])
     out = np.zeros_like(decoded)
     for lo, hi in decode.runs(known):
-        p, _ = skeleton.rebuild(decoded[lo:hi], offsets[lo:hi])
-        if foot_lock:
-            contact = footlock.contacts(raw[lo:hi, PMG_CONTACT], p, level, contact_height)
-            p = footlock.lock_feet(p, contact, given[lo:hi], lengths[lo:hi])
-            p = footlock.lift_swings(p, raw[lo:hi, PMG_CONTACT], given[lo:hi], lengths[lo:hi], level)
-        out[lo:hi] = floor.plant(floor.lift(p, given[lo:hi], level), given[lo:hi], level, lengths[lo:hi])
+        out[lo:hi] = run_stages(decoded[lo:hi], raw[lo:hi, PMG_CONTACT], given[lo:hi], offsets[lo:hi], level,
+                                foot_lock, contact_height)["floor"]
     out[given] = decoded[given]
     return out, offsets
 

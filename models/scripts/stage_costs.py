@@ -25,29 +25,23 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-from pmg import decode, floor, footlock, selfcheck, skeleton, trust  # noqa: E402
+from pmg import floor, output, skeleton  # noqa: E402
 from pmg import evaluate as E  # noqa: E402
 from pmg.motion import PMG_CONTACT  # noqa: E402
 
 
 def stage_by_stage(raw: np.ndarray, given: np.ndarray, w: float, contact_height) -> dict[str, np.ndarray]:
-    """Canonical joints [N, 22, 3] after each output stage (module doc), one run of known
-    frames (every frame), given frames set to the decoded given poses as pmg.output does."""
+    """Canonical joints [N, 22, 3] after each output stage (module doc), every frame
+    known, given frames set to the decoded given poses as pmg.output does: its own stages
+    (``pmg.output.decoded_joints``, ``run_stages``), with and without the foot lock."""
     raw = np.asarray(raw, np.float64)
     n = len(raw)
-    known = np.ones(n, bool)
-    dec = trust.trust_poses(raw, decode.decode_joints(raw, given, known), given, known)
-    dec = selfcheck.blend(dec, given, known, w)
+    dec = output.decoded_joints(raw, given, np.ones(n, bool), w)
     offsets = skeleton.frame_offsets(n, [(int(f), dec[f]) for f in np.nonzero(given)[0]])
-    lengths = skeleton.bone_lengths(offsets)
     level = floor.floor_level(dec[given])
-    out = {"blend": dec}
-    out["skeleton"] = skeleton.rebuild(dec, offsets)[0]
-    contact = footlock.contacts(raw[:, PMG_CONTACT], out["skeleton"], level, contact_height)
-    out["lock"] = footlock.lock_feet(out["skeleton"], contact, given, lengths)
-    out["swings"] = footlock.lift_swings(out["lock"], raw[:, PMG_CONTACT], given, lengths, level)
-    out["floor"] = floor.plant(floor.lift(out["swings"], given, level), given, level, lengths)
-    out["floor_only"] = floor.plant(floor.lift(out["skeleton"], given, level), given, level, lengths)
+    shipped = output.run_stages(dec, raw[:, PMG_CONTACT], given, offsets, level, True, contact_height)
+    unlocked = output.run_stages(dec, raw[:, PMG_CONTACT], given, offsets, level, False, contact_height)
+    out = {"blend": dec, **shipped, "floor_only": unlocked["floor"]}
     for k in out:
         out[k] = np.array(out[k], np.float64)
         out[k][given] = dec[given]
