@@ -357,6 +357,7 @@ def generate_with(
     generator: torch.Generator | None = None,
     foot_lock: bool = True,
     self_check: bool = False,
+    stage_events: bool = True,
 ) -> GenerateResult:
     """Keyframes ``[(frame, joints [22, 3]), ...]`` (or dicts with "frame"/"joints") in the
     user's world -> world joints [N, 22, 3]: encode_keyframes, the loop, de-normalize, then
@@ -365,7 +366,9 @@ def generate_with(
     placement in the user's world). ``self_check``: from 3 keyframes on, generate once more
     per keyframe without it, and move the motion toward the keyframes' interpolation as far
     as the model missed the hidden ones (pmg.selfcheck; its trust is ``result.trust``,
-    and the stage events carry the moved motion too)."""
+    and the stage events carry the moved motion too). ``stage_events``: false leaves
+    ``result.stage_joints`` empty (the self-check's hidden runs: nobody reads theirs, and
+    each costs a pass of the output stages)."""
     if mean is None or std is None:
         raise ValueError("generate needs the 267-dim mean and std")
     mean = np.asarray(mean, np.float32).reshape(-1)
@@ -383,7 +386,7 @@ def generate_with(
     if hidden:  # after the request's own sampling, so that its noise is the same either way
         # (the service runs them first: its noise is seeded per job)
         predicted = {f: generate_with(runner, text, n_frames, rest, mean, std, contact_height, stages, steps,
-                                      guidance, None, generator, foot_lock).joints[f]
+                                      guidance, None, generator, foot_lock, stage_events=False).joints[f]
                      for f, rest in hidden}
         trust = selfcheck.trust_of(int(n_frames), kfs, predicted)
     out = output(raw, given, transform, foot_lock=foot_lock, contact_height=contact_height, trust_weight=trust)
@@ -394,7 +397,7 @@ def generate_with(
          output(raw, given, transform, known=res.stage_of_frame <= k, foot_lock=foot_lock,
                 contact_height=contact_height, placement=out.placement, trust_weight=trust)
          ).joints[res.stage_of_frame == k]
-        for k in range(1, res.n_stages + 1)
+        for k in range(1, res.n_stages + 1) if stage_events
     ]
     return GenerateResult(joints=out.joints, raw=raw, sample=res, transform=out.placement, rotations=out.rotations,
                           stage_joints=stage_joints, trust=trust)

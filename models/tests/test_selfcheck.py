@@ -153,3 +153,29 @@ def test_self_check_on_the_tiny_bundle():
     moved = output(checked.raw, given, checked.transform, known=checked.sample.stage_of_frame <= 1,
                    contact_height=b.contact_height, placement=checked.transform, trust_weight=checked.trust)
     np.testing.assert_allclose(checked.stage_joints[0], moved.joints[first], atol=1e-6)
+
+
+def test_hidden_runs_make_no_stage_events(monkeypatch):
+    """The hidden runs pass the output stages once each (their result), not once per
+    stage: nobody reads their stage events. A run without stage events has the same
+    joints as one with them."""
+    import pmg.sampler as sampler_module
+
+    runner = OrtRunner(TINY)
+    kfs = _keyframes(40, [4, 18, 33])
+
+    def gen(**kw):
+        return generate_bundle(runner, "a person waves", 40, kfs, generator=torch.Generator().manual_seed(5),
+                               stages=3, **kw)
+
+    quiet, full = gen(stage_events=False), gen()
+    assert quiet.stage_joints == [] and len(full.stage_joints) == full.sample.n_stages == 3
+    np.testing.assert_array_equal(quiet.joints, full.joints)
+    calls = []
+    real = sampler_module.output
+    monkeypatch.setattr(sampler_module, "output", lambda *a, **kw: calls.append(kw.get("known")) or real(*a, **kw))
+    checked = gen(self_check=True)
+    # 3 hidden runs (their results), the request's result, its 2 earlier stage events
+    assert len(calls) == 3 + 1 + 2, len(calls)
+    assert sum(k is not None for k in calls) == 2
+    assert len(checked.stage_joints) == 3

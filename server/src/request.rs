@@ -44,6 +44,10 @@ pub struct GenerateRequest {
     pub want_rotations: bool,
     /// Pin the feet while the model's contact channels say so (the output's foot lock).
     pub foot_lock: bool,
+    /// Send each stage's frames as a `JobEvent::Stage` (the output stages run on the
+    /// frames obtained so far for it). The self-check's hidden jobs do not: nobody reads
+    /// their stage events, and each costs a pass of the output stages.
+    pub stage_events: bool,
     /// Run the keyframes' check on the model (`selfcheck`) before the job: `api::pipeline`
     /// does, and hands the job the trust it found. The engine itself ignores it.
     pub self_check: bool,

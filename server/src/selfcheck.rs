@@ -56,7 +56,7 @@ pub fn hidden_seed(seed: u64, index: usize) -> u64 {
 
 /// One request per hidden keyframe ([`hidden_indices`]), in keyframe order: the hidden
 /// keyframe's frame, and the request without it (and without the check, the extra
-/// outputs or a trust of its own).
+/// outputs, stage events or a trust of its own).
 pub fn hidden_requests(req: &GenerateRequest) -> Vec<(usize, GenerateRequest)> {
     hidden_indices(req.keyframes.len())
         .into_iter()
@@ -68,6 +68,7 @@ pub fn hidden_requests(req: &GenerateRequest) -> Vec<(usize, GenerateRequest)> {
                 seed: hidden_seed(req.seed, i),
                 want_features: false,
                 want_rotations: false,
+                stage_events: false,
                 self_check: false,
                 trust: Vec::new(),
                 ..req.clone()
@@ -246,6 +247,7 @@ mod tests {
             want_features: true,
             want_rotations: true,
             foot_lock: true,
+            stage_events: true,
             self_check: true,
             trust: vec![0.5],
         };
@@ -258,6 +260,7 @@ mod tests {
             assert!(r.keyframes.iter().all(|k| k.frame != *frame));
             assert_eq!(r.seed, hidden_seed(7, i));
             assert!(!r.self_check && !r.want_features && !r.want_rotations && r.trust.is_empty());
+            assert!(!r.stage_events, "nobody reads a hidden job's stage events");
             assert_eq!((r.samples, r.frames, r.foot_lock), (2, 40, true));
         }
         assert!(hidden_requests(&GenerateRequest {

@@ -410,6 +410,7 @@ mod tests {
             want_features: false,
             want_rotations: true,
             foot_lock: true,
+            stage_events: true,
             self_check: false,
             trust: Vec::new(),
         };

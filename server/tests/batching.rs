@@ -72,6 +72,7 @@ fn build(bundle: &Bundle, s: &Spec) -> GenerateRequest {
         want_features: false,
         want_rotations: false,
         foot_lock: true,
+        stage_events: true,
         self_check: false,
         trust: Vec::new(),
     }
@@ -520,6 +521,45 @@ fn deadlines_drop_running_and_queued_jobs() {
 
     // the engine goes on serving
     wait(&mut handle.submit(simple(&bundle, 40, 3, 1)).unwrap());
+}
+
+/// A job without stage events (the self-check's hidden jobs) sends only its result,
+/// and that result is the one the job with stage events gives, bit for bit.
+#[test]
+fn a_job_without_stage_events_sends_only_its_result() {
+    let (bundle, handle) = engine(EngineConfig::default());
+    let req = build(
+        &bundle,
+        &Spec {
+            text: "a person walks forward",
+            frames: 60,
+            keyframes: vec![0, 25, 59],
+            stages: 3,
+            steps: 4,
+            guidance: 2.5,
+            seed: 11,
+            samples: 2,
+        },
+    );
+    let events = |req: GenerateRequest| {
+        let mut rx = handle.submit(req).unwrap();
+        let mut stages = 0;
+        loop {
+            match rx.blocking_recv() {
+                Some(JobEvent::Stage(_)) => stages += 1,
+                Some(JobEvent::Done(result)) => return (stages, result),
+                other => panic!("expected a stage update or the result, got {other:?}"),
+            }
+        }
+    };
+    let (with, full) = events(req.clone());
+    let (without, quiet) = events(GenerateRequest {
+        stage_events: false,
+        ..req
+    });
+    assert_eq!((with, without), (6, 0), "3 stages x 2 samples, then none");
+    assert_eq!(bits(&full), bits(&quiet));
+    assert_eq!(full.samples[0].stage_frames, quiet.samples[0].stage_frames);
 }
 
 #[test]

@@ -148,6 +148,7 @@ fn request(bundle: &Bundle, c: &Case) -> GenerateRequest {
         want_features: true,
         want_rotations: false,
         foot_lock: true,
+        stage_events: true,
         self_check: false,
         trust: Vec::new(),
     }
@@ -643,6 +644,7 @@ fn seeded(
         want_features: false,
         want_rotations: false,
         foot_lock: true,
+        stage_events: true,
         self_check: false,
         trust: Vec::new(),
     }

@@ -329,6 +329,7 @@ where
             // the files are written from the rotations
             want_rotations: formats.rotations || formats.bvh || formats.glb || formats.glb_bones,
             foot_lock: body.foot_lock.unwrap_or(DEFAULT_FOOT_LOCK),
+            stage_events: true,
             self_check: body.self_check.unwrap_or(DEFAULT_SELF_CHECK),
             trust: Vec::new(),
         },

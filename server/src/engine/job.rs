@@ -630,6 +630,13 @@ impl Job {
             if let Some(t) = &mut self.trace {
                 t.stage_x0[si].push(s.x.clone());
             }
+            if !self.req.stage_events {
+                // no event to make: the output stages run once, for the result
+                if k == n_stages {
+                    self.samples[si].output = Some(self.output_of(si, k));
+                }
+                continue;
+            }
             let out = self.output_of(si, k);
             let joints = frames.iter().map(|&f| out.joints[f]).collect();
             if k == n_stages {

@@ -782,6 +782,7 @@ impl EngineHandle {
                 want_features: false,
                 want_rotations: false,
                 foot_lock: true,
+                stage_events: true,
                 self_check: false,
                 trust: Vec::new(),
             };
