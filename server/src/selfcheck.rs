@@ -39,6 +39,12 @@ pub fn hidden_indices(n: usize) -> Vec<usize> {
     if n < MIN_GIVEN {
         return Vec::new();
     }
+    spread(n)
+}
+
+/// All of `n` indices up to [`MAX_HIDDEN`], else [`MAX_HIDDEN`] of them evenly spaced
+/// from the first to the last.
+fn spread(n: usize) -> Vec<usize> {
     if n <= MAX_HIDDEN {
         return (0..n).collect();
     }
@@ -58,11 +64,28 @@ pub fn hidden_seed(seed: u64, index: usize) -> u64 {
 /// keyframe's frame, and the request without it (and without the check, the extra
 /// outputs, stage events or a trust of its own).
 pub fn hidden_requests(req: &GenerateRequest) -> Vec<(usize, GenerateRequest)> {
-    hidden_indices(req.keyframes.len())
+    hidden_window_requests(req, 0)
+}
+
+/// [`hidden_requests`] for a timeline window's request, whose first `context` keyframes
+/// are the window's context frames (`timeline::window_request`). Those are never hidden,
+/// and together they are one anchor of the interpolation: with context the check runs
+/// from two of the window's own keyframes on (hiding one leaves the context and the
+/// other), without it from [`MIN_GIVEN`]. Of the window's own keyframes all are hidden up
+/// to [`MAX_HIDDEN`], else that many evenly spaced; the seeds count them from 0.
+pub fn hidden_window_requests(
+    req: &GenerateRequest,
+    context: usize,
+) -> Vec<(usize, GenerateRequest)> {
+    let own = req.keyframes.len().saturating_sub(context);
+    if own + usize::from(context > 0) < MIN_GIVEN {
+        return Vec::new();
+    }
+    spread(own)
         .into_iter()
         .map(|i| {
             let mut keyframes = req.keyframes.clone();
-            let hidden = keyframes.remove(i);
+            let hidden = keyframes.remove(context + i);
             let request = GenerateRequest {
                 keyframes,
                 seed: hidden_seed(req.seed, i),
@@ -268,6 +291,63 @@ mod tests {
             ..req.clone()
         })
         .is_empty());
+    }
+
+    #[test]
+    fn a_window_hides_its_own_keyframes_never_its_context() {
+        let req = |n: usize| GenerateRequest {
+            text: "a".into(),
+            token_ids: vec![1],
+            frames: 80,
+            keyframes: (0..n)
+                .map(|i| Keyframe {
+                    frame: 3 * i,
+                    joints: to_f32(&pose(i as u64)),
+                })
+                .collect(),
+            stages: 3,
+            steps: 10,
+            guidance: 2.0,
+            seed: 9,
+            samples: 1,
+            want_features: false,
+            want_rotations: true,
+            foot_lock: true,
+            stage_events: true,
+            self_check: false,
+            trust: Vec::new(),
+        };
+        // 4 context frames (0, 3, 6, 9) and 2 own keyframes (12, 15): the context is one
+        // anchor, so both own keyframes are hidden, each with the seed of its own index
+        let hidden = hidden_window_requests(&req(6), 4);
+        let frames: Vec<usize> = hidden.iter().map(|(f, _)| *f).collect();
+        assert_eq!(frames, vec![12, 15]);
+        for (i, (frame, r)) in hidden.iter().enumerate() {
+            assert_eq!(r.keyframes.len(), 5);
+            assert_eq!(r.keyframes[..4], req(6).keyframes[..4], "the context stays");
+            assert!(r.keyframes.iter().all(|k| k.frame != *frame));
+            assert_eq!(r.seed, hidden_seed(9, i));
+            assert!(!r.stage_events && !r.want_rotations && r.trust.is_empty());
+        }
+        // one own keyframe after the context: hiding it would leave the context alone
+        assert!(hidden_window_requests(&req(5), 4).is_empty());
+        // no context: the rule of a request of one window
+        assert!(hidden_window_requests(&req(2), 0).is_empty());
+        assert_eq!(hidden_window_requests(&req(3), 0).len(), 3);
+        let seeds = |h: Vec<(usize, GenerateRequest)>| -> Vec<(usize, u64)> {
+            h.into_iter().map(|(f, r)| (f, r.seed)).collect()
+        };
+        assert_eq!(
+            seeds(hidden_window_requests(&req(3), 0)),
+            seeds(hidden_requests(&req(3)))
+        );
+        // more own keyframes than MAX_HIDDEN: that many, evenly spread, the ends included
+        let many: Vec<usize> = hidden_window_requests(&req(24), 4)
+            .iter()
+            .map(|(f, _)| *f)
+            .collect();
+        assert_eq!(many.len(), MAX_HIDDEN);
+        assert_eq!((many[0], many[MAX_HIDDEN - 1]), (12, 69));
     }
 
     #[test]

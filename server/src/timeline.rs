@@ -185,7 +185,8 @@ pub fn window_request(
         keyframes: context.chain(given).collect(),
         seed: window_seed(base.seed, w, sample),
         samples: 1,
-        // a window's keyframes include its context frames: no check (section 9)
+        // the pipeline runs the window's check (selfcheck::hidden_window_requests), not
+        // the engine
         self_check: false,
         trust: Vec::new(),
         ..base.clone()
@@ -201,12 +202,15 @@ pub struct Assembly {
     pub features: Option<Vec<Vec<f32>>>,
     /// Per stage the timeline frames it produced, over all windows.
     pub stage_frames: Vec<Vec<usize>>,
+    /// The lowest self-check trust of the windows so far (none: no window yet).
+    pub trust: Option<f64>,
 }
 
 impl Assembly {
     /// Appends window `win`'s new frames from its result `part` (a window-sized sample).
     pub fn append(&mut self, win: &Window, part: SampleResult) {
         debug_assert_eq!(self.joints.len(), win.first_new());
+        self.trust = Some(self.trust.map_or(part.trust, |t| t.min(part.trust)));
         let skip = win.context;
         self.joints.extend_from_slice(&part.joints[skip..]);
         fn extend<T: Clone>(into: &mut Option<Vec<T>>, from: Option<Vec<T>>, skip: usize) {
@@ -228,7 +232,8 @@ impl Assembly {
         }
     }
 
-    /// The finished sample: the keyframe reports measured on the assembled joints.
+    /// The finished sample: the keyframe reports measured on the assembled joints, and
+    /// the lowest trust of its windows (1 where none was checked).
     pub fn finish(self, keyframes: &[Keyframe]) -> SampleResult {
         let reports = keyframes
             .iter()
@@ -248,7 +253,7 @@ impl Assembly {
             stage_frames,
             keyframes: reports,
             features: self.features,
-            trust: 1.0,
+            trust: self.trust.unwrap_or(1.0),
         }
     }
 }

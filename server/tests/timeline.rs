@@ -414,3 +414,80 @@ async fn a_shutdown_lets_a_timeline_in_flight_finish() {
         "the workers stopped after the timeline"
     );
 }
+
+/// The self-check runs per window (docs/contract.md section 10): a window whose own
+/// keyframes and context leave an interpolation after hiding one is checked before its
+/// jobs run, each sample with its own trust; a sample reports its windows' lowest.
+#[tokio::test(flavor = "multi_thread")]
+async fn each_window_with_enough_keyframes_is_checked() {
+    let bundle = common::load_bundle();
+    let server = start_server(bundle.clone(), ApiConfig::default()).await;
+    make_ready(&server, bundle, EngineConfig::default()).await;
+    let addrs = Addrs::of(&server);
+    const N: usize = 300;
+    let base = json!({"text": "a person walks", "frames": N, "steps": 2, "seed": 4});
+    let (status, _, free) = common::generate(&addrs, &base).await;
+    assert_eq!(status, StatusCode::OK, "{free}");
+    let take = motion(&free["samples"][0]["joints"]);
+    // every 30 frames, moved as an animator's edit would move them
+    let key_frames: Vec<usize> = (10..N).step_by(30).chain([N - 1]).collect();
+    let keyframes: Vec<Value> = key_frames
+        .iter()
+        .map(|&f| {
+            let joints: Vec<Vec<f64>> = take[f]
+                .iter()
+                .map(|p| vec![p[0] + 0.2, p[1], p[2] + 0.1 * (f as f64 / 100.0).sin()])
+                .collect();
+            json!({"frame": f, "joints": joints})
+        })
+        .collect();
+    let mut body = base.clone();
+    body["keyframes"] = json!(keyframes);
+    body["samples"] = json!(2);
+    let count = |text: &str| common::metric(text, "pmg_self_check_trust_count", &[]);
+    let before = count(&common::metrics_text(&addrs).await);
+    let (status, _, checked) = common::generate(&addrs, &body).await;
+    assert_eq!(status, StatusCode::OK, "{checked}");
+    let observed = count(&common::metrics_text(&addrs).await) - before;
+    body["self_check"] = json!(false);
+    let (status, _, plain) = common::generate(&addrs, &body).await;
+    assert_eq!(status, StatusCode::OK, "{plain}");
+
+    // the windows the rule checks: own keyframes, plus the context as one anchor
+    let windows = checked["windows"].as_array().unwrap();
+    assert!(windows.len() >= 2, "{windows:?}");
+    let checked_windows = windows
+        .iter()
+        .filter(|w| {
+            let start = w["start"].as_u64().unwrap() as usize;
+            let context = w["context"].as_u64().unwrap() as usize;
+            let end = start + w["frames"].as_u64().unwrap() as usize;
+            let own = key_frames
+                .iter()
+                .filter(|&&f| f >= start + context && f < end)
+                .count();
+            own + usize::from(context > 0) >= 3
+        })
+        .count();
+    assert!(checked_windows >= 2, "{windows:?}");
+    // one trust per checked window and sample (other tests add none: no keyframes)
+    assert_eq!(observed, (2 * checked_windows) as f64);
+    for (c, p) in checked["samples"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .zip(plain["samples"].as_array().unwrap())
+    {
+        let trust = c["trust"].as_f64().unwrap();
+        assert!((0.0..=1.0).contains(&trust), "{trust}");
+        assert_eq!(p["trust"], json!(1.0), "self_check: false");
+        for r in c["keyframes"].as_array().unwrap() {
+            assert!(r["max_joint_error"].as_f64().unwrap() <= 1e-4, "{r}");
+        }
+        assert_eq!(motion(&c["joints"]).len(), N);
+        if trust < 1.0 {
+            assert_ne!(c["joints"], p["joints"], "a trust below 1 moved the motion");
+        }
+    }
+    server.stop(Duration::from_secs(10)).await.unwrap();
+}

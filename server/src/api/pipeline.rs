@@ -3,7 +3,8 @@
 //! deadline. A request longer than one window runs its windows here, one after
 //! another (`timeline` lays them out); a request of one window with the self-check
 //! runs its hidden jobs first (`selfcheck`), then its own job with the trust they
-//! gave. HTTP, gRPC and the CLI all go through here.
+//! gave, and so does each window of a timeline that holds enough keyframes. HTTP, gRPC
+//! and the CLI all go through here.
 
 use super::error::ApiError;
 use super::validate::{self, Formats, GenerateBody, Limits, Validated};
@@ -60,20 +61,70 @@ struct CheckRun {
     _hold: Hold,
 }
 
+/// Waits until every job of `jobs` has its result in `results` (indexed by the jobs'
+/// keys); their stage events are skipped (the self-check's hidden jobs make none).
+async fn await_results(
+    engine: &EngineHandle,
+    deadline: Deadline,
+    jobs: &mut StreamMap<usize, ReceiverStream<JobEvent>>,
+    results: &mut [Option<GenerateResult>],
+) -> Result<(), ApiError> {
+    while results.iter().any(Option::is_none) {
+        let event = tokio::time::timeout_at(deadline.at, jobs.next()).await;
+        match event {
+            Err(_) => {
+                return Err(ApiError::DeadlineExceeded {
+                    after: deadline.budget,
+                })
+            }
+            Ok(None) => return Err(dropped(engine, deadline)),
+            Ok(Some((_, JobEvent::Stage(_)))) => {}
+            Ok(Some((i, JobEvent::Done(result)))) => results[i] = Some(result),
+            Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
+        }
+    }
+    Ok(())
+}
+
+/// The trust `hidden` jobs give a request of `keyframes` (`selfcheck::trust_of`): the
+/// frame each left out and its result, whose sample `sample` predicts that frame.
+fn trust_from(
+    keyframes: &[crate::request::Keyframe],
+    hidden: &[(usize, &GenerateResult)],
+    sample: usize,
+) -> f64 {
+    let predicted: Vec<(usize, Pose)> = hidden
+        .iter()
+        .filter_map(|&(f, r)| Some((f, *r.samples.get(sample)?.joints.get(f)?)))
+        .collect();
+    let trust = selfcheck::trust_of(keyframes, &predicted);
+    METRICS.self_check_trust.observe(trust);
+    trust
+}
+
+/// A timeline window's self-check in flight: every sample's hidden jobs, queued
+/// together, and the window's own jobs they hold back.
+struct WindowCheck {
+    /// Per hidden job: its sample and the (window) frame it leaves out.
+    hidden: Vec<(usize, usize)>,
+    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
+    results: Vec<Option<GenerateResult>>,
+    /// The window's request of each sample, queued with its trust once all are done.
+    requests: Vec<GenerateRequest>,
+}
+
 impl CheckRun {
     /// Per sample, the trust the hidden keyframes give the model: sample `s` of each
     /// hidden job predicts the frame that job left out.
     fn trust(&self) -> Vec<f64> {
+        let hidden: Vec<(usize, &GenerateResult)> = self
+            .frames
+            .iter()
+            .zip(&self.results)
+            .filter_map(|(&f, r)| Some((f, r.as_ref()?)))
+            .collect();
         (0..self.request.samples)
-            .map(|s| {
-                let predicted: Vec<(usize, Pose)> = self
-                    .frames
-                    .iter()
-                    .zip(&self.results)
-                    .filter_map(|(&f, r)| Some((f, *r.as_ref()?.samples.get(s)?.joints.get(f)?)))
-                    .collect();
-                selfcheck::trust_of(&self.request.keyframes, &predicted)
-            })
+            .map(|s| trust_from(&self.request.keyframes, &hidden, s))
             .collect()
     }
 }
@@ -90,6 +141,8 @@ struct TimelineRun {
     jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
     /// Per sample, the running window's result once it is done.
     results: Vec<Option<GenerateResult>>,
+    /// The running window's self-check, until its jobs are queued.
+    check: Option<WindowCheck>,
     assembly: Vec<timeline::Assembly>,
     /// Events ready to hand out (the window events, then `Done`).
     ready: VecDeque<Progress>,
@@ -246,6 +299,7 @@ pub fn start(
             current: 0,
             jobs: StreamMap::new(),
             results: vec![None; samples],
+            check: None,
             assembly: vec![timeline::Assembly::default(); samples],
             ready: VecDeque::new(),
             timings: Timings::default(),
@@ -280,16 +334,19 @@ fn submit_error(e: SubmitError) -> ApiError {
 }
 
 impl TimelineRun {
-    /// Queues the current window's jobs, one per sample, all or none. The first
-    /// window is admitted like any request (a full queue is a 429); the later ones
-    /// belong to a request already admitted, so they skip the queue's capacity.
+    /// Queues the current window's jobs, one per sample, all or none; with the
+    /// self-check and enough keyframes in the window (`selfcheck::hidden_window_requests`)
+    /// its hidden jobs instead, every sample's, and the window's jobs wait for them
+    /// ([`TimelineRun::check_done`]). The first window is admitted like any request (a
+    /// full queue is a 429); the later ones belong to a request already admitted, so
+    /// they skip the queue's capacity.
     fn submit_window(
         &mut self,
         engine: &EngineHandle,
         options: SubmitOptions,
     ) -> Result<(), ApiError> {
         let w = self.current;
-        let requests = (0..self.request.samples)
+        let requests: Vec<GenerateRequest> = (0..self.request.samples)
             .map(|s| {
                 timeline::window_request(
                     &self.request,
@@ -305,13 +362,91 @@ impl TimelineRun {
             continuation: w > 0,
             ..options
         };
-        let receivers = engine.submit_all(requests, options).map_err(submit_error)?;
+        let context = self.windows[w].context;
+        let (hidden, jobs): (Vec<(usize, usize)>, Vec<GenerateRequest>) = if self.request.self_check
+        {
+            requests
+                .iter()
+                .enumerate()
+                .flat_map(|(s, r)| {
+                    selfcheck::hidden_window_requests(r, context)
+                        .into_iter()
+                        .map(move |(f, h)| ((s, f), h))
+                })
+                .unzip()
+        } else {
+            Default::default()
+        };
         METRICS.windows.inc();
+        if hidden.is_empty() {
+            return self.queue_window(engine, requests, options);
+        }
+        let receivers = engine.submit_all(jobs, options).map_err(submit_error)?;
+        self.check = Some(WindowCheck {
+            results: vec![None; hidden.len()],
+            hidden,
+            jobs: receivers
+                .into_iter()
+                .map(ReceiverStream::new)
+                .enumerate()
+                .collect(),
+            requests,
+        });
+        Ok(())
+    }
+
+    /// Queues the window's jobs of `requests`, one per sample.
+    fn queue_window(
+        &mut self,
+        engine: &EngineHandle,
+        requests: Vec<GenerateRequest>,
+        options: SubmitOptions,
+    ) -> Result<(), ApiError> {
+        let receivers = engine.submit_all(requests, options).map_err(submit_error)?;
         for (s, rx) in receivers.into_iter().enumerate() {
             self.jobs.insert(s, ReceiverStream::new(rx));
         }
         self.results.iter_mut().for_each(|r| *r = None);
         Ok(())
+    }
+
+    /// With a window's self-check in flight: waits for its hidden jobs, then queues the
+    /// window's jobs, each sample's with the trust its own hidden jobs gave.
+    async fn check_done(
+        &mut self,
+        engine: &EngineHandle,
+        deadline: Deadline,
+    ) -> Result<(), ApiError> {
+        let Some(mut check) = self.check.take() else {
+            return Ok(());
+        };
+        await_results(engine, deadline, &mut check.jobs, &mut check.results).await?;
+        let requests = check
+            .requests
+            .into_iter()
+            .enumerate()
+            .map(|(s, request)| {
+                // a window job has one sample: sample 0 of each of its hidden jobs
+                let hidden: Vec<(usize, &GenerateResult)> = check
+                    .hidden
+                    .iter()
+                    .zip(&check.results)
+                    .filter(|((sample, _), _)| *sample == s)
+                    .filter_map(|(&(_, f), r)| Some((f, r.as_ref()?)))
+                    .collect();
+                let trust = trust_from(&request.keyframes, &hidden, 0);
+                GenerateRequest {
+                    trust: vec![trust],
+                    ..request
+                }
+            })
+            .collect();
+        let options = SubmitOptions {
+            deadline: Some(deadline.at.into_std()),
+            continuation: true,
+            ..SubmitOptions::default()
+        };
+        self.queue_window(engine, requests, options)
     }
 
     /// Adds the finished window to each sample's motion and makes its events; queues
@@ -368,24 +503,8 @@ async fn check_done(
     deadline: Deadline,
     check: &mut CheckRun,
 ) -> Result<mpsc::Receiver<JobEvent>, ApiError> {
-    while check.results.iter().any(Option::is_none) {
-        let event = tokio::time::timeout_at(deadline.at, check.jobs.next()).await;
-        match event {
-            Err(_) => {
-                return Err(ApiError::DeadlineExceeded {
-                    after: deadline.budget,
-                })
-            }
-            Ok(None) => return Err(dropped(engine, deadline)),
-            Ok(Some((_, JobEvent::Stage(_)))) => {}
-            Ok(Some((i, JobEvent::Done(result)))) => check.results[i] = Some(result),
-            Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
-        }
-    }
+    await_results(engine, deadline, &mut check.jobs, &mut check.results).await?;
     let trust = check.trust();
-    for &w in &trust {
-        METRICS.self_check_trust.observe(w);
-    }
     let request = GenerateRequest {
         trust,
         ..check.request.clone()
@@ -431,6 +550,10 @@ impl Submitted {
         loop {
             if let Some(progress) = run.ready.pop_front() {
                 return Ok(progress);
+            }
+            if run.check.is_some() {
+                run.check_done(&self.engine, self.deadline).await?;
+                continue;
             }
             if run.results.iter().all(Option::is_some) {
                 run.window_done(&self.engine, self.deadline)?;

@@ -31,7 +31,7 @@ pub struct SampleResponse {
     pub keyframes: Vec<KeyframeReport>,
     /// The self-check's trust in the model's motion, 0..=1 (`crate::selfcheck`): the
     /// motion is the keyframes' interpolation plus this share of the model's difference
-    /// from it; 1 when the check did not run.
+    /// from it; 1 when the check did not run; in a timeline, the lowest of its windows'.
     pub trust: f64,
     /// `[frames][feature_dim]`, de-normalized; present when "features" was asked for.
     #[serde(skip_serializing_if = "Option::is_none")]
