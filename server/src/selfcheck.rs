@@ -68,20 +68,18 @@ pub fn hidden_requests(req: &GenerateRequest) -> Vec<(usize, GenerateRequest)> {
 }
 
 /// [`hidden_requests`] for a timeline window's request, whose first `context` keyframes
-/// are the window's context frames (`timeline::window_request`). Those are never hidden,
-/// and together they are one anchor of the interpolation: with context the check runs
-/// from two of the window's own keyframes on (hiding one leaves the context and the
-/// other), without it from [`MIN_GIVEN`]. Of the window's own keyframes all are hidden up
-/// to [`MAX_HIDDEN`], else that many evenly spaced; the seeds count them from 0.
+/// are the window's context frames (`timeline::window_request`): the rule of
+/// [`hidden_indices`] on the window's own keyframes, the context never hidden (it stays
+/// in every hidden job and in the interpolation); the seeds count the own keyframes
+/// from 0. Why not from two own keyframes, with the context as the third anchor: on
+/// long CMU takes with keyframes every 70 frames, two hidden frames gave a trust near
+/// the prior's 0.5 where the model was 3 cm better than lerp (docs/default-model.md).
 pub fn hidden_window_requests(
     req: &GenerateRequest,
     context: usize,
 ) -> Vec<(usize, GenerateRequest)> {
     let own = req.keyframes.len().saturating_sub(context);
-    if own + usize::from(context > 0) < MIN_GIVEN {
-        return Vec::new();
-    }
-    spread(own)
+    hidden_indices(own)
         .into_iter()
         .map(|i| {
             let mut keyframes = req.keyframes.clone();
@@ -317,20 +315,20 @@ mod tests {
             self_check: false,
             trust: Vec::new(),
         };
-        // 4 context frames (0, 3, 6, 9) and 2 own keyframes (12, 15): the context is one
-        // anchor, so both own keyframes are hidden, each with the seed of its own index
-        let hidden = hidden_window_requests(&req(6), 4);
+        // 4 context frames (0, 3, 6, 9) and 3 own keyframes (12, 15, 18): the own ones
+        // are hidden, each with the seed of its own index
+        let hidden = hidden_window_requests(&req(7), 4);
         let frames: Vec<usize> = hidden.iter().map(|(f, _)| *f).collect();
-        assert_eq!(frames, vec![12, 15]);
+        assert_eq!(frames, vec![12, 15, 18]);
         for (i, (frame, r)) in hidden.iter().enumerate() {
-            assert_eq!(r.keyframes.len(), 5);
-            assert_eq!(r.keyframes[..4], req(6).keyframes[..4], "the context stays");
+            assert_eq!(r.keyframes.len(), 6);
+            assert_eq!(r.keyframes[..4], req(7).keyframes[..4], "the context stays");
             assert!(r.keyframes.iter().all(|k| k.frame != *frame));
             assert_eq!(r.seed, hidden_seed(9, i));
             assert!(!r.stage_events && !r.want_rotations && r.trust.is_empty());
         }
-        // one own keyframe after the context: hiding it would leave the context alone
-        assert!(hidden_window_requests(&req(5), 4).is_empty());
+        // two own keyframes after the context: too few, as in a request of one window
+        assert!(hidden_window_requests(&req(6), 4).is_empty());
         // no context: the rule of a request of one window
         assert!(hidden_window_requests(&req(2), 0).is_empty());
         assert_eq!(hidden_window_requests(&req(3), 0).len(), 3);

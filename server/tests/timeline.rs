@@ -415,9 +415,9 @@ async fn a_shutdown_lets_a_timeline_in_flight_finish() {
     );
 }
 
-/// The self-check runs per window (docs/contract.md section 10): a window whose own
-/// keyframes and context leave an interpolation after hiding one is checked before its
-/// jobs run, each sample with its own trust; a sample reports its windows' lowest.
+/// The self-check runs per window (docs/contract.md section 9): a window with 3
+/// keyframes of its own is checked before its jobs run, each sample with its own trust;
+/// a sample reports its windows' lowest.
 #[tokio::test(flavor = "multi_thread")]
 async fn each_window_with_enough_keyframes_is_checked() {
     let bundle = common::load_bundle();
@@ -453,7 +453,7 @@ async fn each_window_with_enough_keyframes_is_checked() {
     let (status, _, plain) = common::generate(&addrs, &body).await;
     assert_eq!(status, StatusCode::OK, "{plain}");
 
-    // the windows the rule checks: own keyframes, plus the context as one anchor
+    // the windows the rule checks: 3 keyframes or more of their own
     let windows = checked["windows"].as_array().unwrap();
     assert!(windows.len() >= 2, "{windows:?}");
     let checked_windows = windows
@@ -466,7 +466,7 @@ async fn each_window_with_enough_keyframes_is_checked() {
                 .iter()
                 .filter(|&&f| f >= start + context && f < end)
                 .count();
-            own + usize::from(context > 0) >= 3
+            own >= 3
         })
         .count();
     assert!(checked_windows >= 2, "{windows:?}");

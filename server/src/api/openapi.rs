@@ -219,7 +219,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     },
                     "self_check": {
                         "type": ["boolean", "null"], "default": DEFAULT_SELF_CHECK,
-                        "description": "From 3 keyframes on (in a timeline, per window: from 2 of its own keyframes after the context frames, which are never hidden): generate once more per keyframe without it (8 of them at most, evenly spread), and move the motion toward the keyframes' linear interpolation as far as the model missed the hidden ones; each sample's `trust` says how far the model was trusted (in a timeline, its windows' lowest). On motion unlike the model's training data this keeps it from being worse than the interpolation; it costs one generation per hidden keyframe. Absent or null means true."
+                        "description": "From 3 keyframes on (in a timeline, per window with 3 keyframes of its own): generate once more per keyframe without it (8 of them at most, evenly spread), and move the motion toward the keyframes' linear interpolation as far as the model missed the hidden ones; each sample's `trust` says how far the model was trusted (in a timeline, its windows' lowest). On motion unlike the model's training data this keeps it from being worse than the interpolation; it costs one generation per hidden keyframe. Absent or null means true."
                     }
                 }
             }));
