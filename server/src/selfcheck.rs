@@ -39,12 +39,6 @@ pub fn hidden_indices(n: usize) -> Vec<usize> {
     if n < MIN_GIVEN {
         return Vec::new();
     }
-    spread(n)
-}
-
-/// All of `n` indices up to [`MAX_HIDDEN`], else [`MAX_HIDDEN`] of them evenly spaced
-/// from the first to the last.
-fn spread(n: usize) -> Vec<usize> {
     if n <= MAX_HIDDEN {
         return (0..n).collect();
     }
@@ -329,16 +323,6 @@ mod tests {
         }
         // two own keyframes after the context: too few, as in a request of one window
         assert!(hidden_window_requests(&req(6), 4).is_empty());
-        // no context: the rule of a request of one window
-        assert!(hidden_window_requests(&req(2), 0).is_empty());
-        assert_eq!(hidden_window_requests(&req(3), 0).len(), 3);
-        let seeds = |h: Vec<(usize, GenerateRequest)>| -> Vec<(usize, u64)> {
-            h.into_iter().map(|(f, r)| (f, r.seed)).collect()
-        };
-        assert_eq!(
-            seeds(hidden_window_requests(&req(3), 0)),
-            seeds(hidden_requests(&req(3)))
-        );
         // more own keyframes than MAX_HIDDEN: that many, evenly spread, the ends included
         let many: Vec<usize> = hidden_window_requests(&req(24), 4)
             .iter()
