@@ -232,6 +232,37 @@ def interpolate_held(n_frames: int, frames, values) -> np.ndarray:
     return out.reshape((n_frames,) + v.shape[1:])
 
 
+def interpolate_smooth(n_frames: int, frames, values) -> np.ndarray:
+    """[N, ...] float64: ``values`` [K, ...] at ``frames`` (K increasing frame indices), a
+    cubic Hermite spline per component between consecutive frames, held before the first
+    and after the last. Its tangent at a frame is the slope from the frame before it to
+    the one after (at the first and the last, the slope of their one segment), so it
+    passes through every value with no kink in its velocity there; with two frames it is
+    :func:`interpolate_held`'s line. The self-check's move toward the keyframes
+    (``pmg.selfcheck.blend``): on the real takes, from 4 given frames on, it is nearer
+    them than the line on every set here but one (docs/default-model.md)."""
+    f = np.asarray(frames, dtype=np.float64)
+    v = np.asarray(values, dtype=np.float64)
+    if len(f) < 3:
+        return interpolate_held(n_frames, f, v)
+    p = v.reshape(len(f), -1)
+    lo = np.maximum(np.arange(len(f)) - 1, 0)
+    hi = np.minimum(np.arange(len(f)) + 1, len(f) - 1)
+    m = (p[hi] - p[lo]) / (f[hi] - f[lo])[:, None]
+    t = np.arange(n_frames, dtype=np.float64)
+    out = np.where((t <= f[0])[:, None], p[0], p[-1])
+    inside = (t > f[0]) & (t < f[-1])
+    ti = t[inside]
+    i = np.searchsorted(f, ti, side="right") - 1  # f[i] <= t < f[i + 1]
+    h = f[i + 1] - f[i]
+    u = (ti - f[i]) / h
+    h00, h10 = (1.0 + 2.0 * u) * (1.0 - u) ** 2, u * (1.0 - u) ** 2
+    h01, h11 = u * u * (3.0 - 2.0 * u), u * u * (u - 1.0)
+    out[inside] = (h00[:, None] * p[i] + (h10 * h)[:, None] * m[i]
+                   + h01[:, None] * p[i + 1] + (h11 * h)[:, None] * m[i + 1])
+    return out.reshape((n_frames,) + v.shape[1:])
+
+
 # ---------------------------------------------------------------------------
 # Facing, IK, FK
 # ---------------------------------------------------------------------------

@@ -8,7 +8,7 @@ of the same others with the given pose. The least-squares weight ``w`` of
 ``lerp + w (model - lerp)`` over the hidden frames, shrunk toward an even blend as far as
 the hidden frames disagree on it and clipped to [0, 1] (:func:`fit_trust`), is the trust
 the keyframes give the model. The output stages then move every generated frame by ``1 - w``
-toward the keyframes' interpolation (:func:`blend`), before the skeleton and the foot lock,
+toward the keyframes' smooth interpolation (:func:`blend`), before the skeleton and the foot lock,
 so the bones stay rigid and the feet planted, and the keyframes are met as before.
 
 From :data:`MIN_GIVEN` given frames on: with two, hiding one leaves one, and the check
@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from .motion import interpolate_held
+from .motion import interpolate_held, interpolate_smooth
 
 #: Fewest given frames the check runs on.
 MIN_GIVEN = 3
@@ -109,14 +109,21 @@ def trust_of(n_frames: int, keyframes: list, predicted: dict[int, np.ndarray]) -
 
 
 def blend(joints: np.ndarray, given: np.ndarray, known: np.ndarray, w: float) -> np.ndarray:
-    """Known generated frames moved by ``1 - w`` toward the interpolation of the given
-    frames' joints (held beyond the ends); given frames and unknown ones unchanged."""
+    """Known generated frames moved by ``1 - w`` toward the given frames' joints'
+    smooth interpolation (``pmg.motion.interpolate_smooth``, held beyond the ends); given
+    frames and unknown ones unchanged.
+
+    Smooth, not the line that :func:`fit_trust` weighs the model against: where the
+    motion leans toward its keyframes the spline is nearer the real motion than the
+    line, and has no kink at each keyframe. The fit keeps the line: at the hidden frames
+    the gap is doubled, the spline through the other keyframes overshoots there, and a
+    fit against it trusted the model more (docs/default-model.md)."""
     given = np.asarray(given, bool)
     if w >= 1.0 or not given.any():
         return joints
     frames = np.nonzero(given)[0]
-    lerp = interpolate(len(joints), frames, joints[frames])
+    target = interpolate_smooth(len(joints), frames, joints[frames])
     out = np.array(joints, np.float64, copy=True)
     move = np.asarray(known, bool) & ~given
-    out[move] = lerp[move] + w * (out[move] - lerp[move])
+    out[move] = target[move] + w * (out[move] - target[move])
     return out

@@ -335,3 +335,30 @@ def test_encode_keyframes_errors():
         M.encode_keyframes([(0, np.zeros((22, 3)))], np.zeros(267), np.ones(267))
     with pytest.raises(ValueError):
         M.encode_keyframes([(0, pose)], np.zeros(263), np.ones(263))
+
+
+def test_interpolate_smooth_is_a_hermite_spline_through_the_values():
+    """pmg.motion.interpolate_smooth: scipy's cubic Hermite spline with the tangents of its
+    rule (the slope from the frame before to the one after; the one segment's at the
+    ends), held beyond the first and the last frame; through every value; with two
+    frames the line of interpolate_held."""
+    from scipy.interpolate import CubicHermiteSpline
+
+    rng = np.random.default_rng(3)
+    f = np.array([4.0, 11.0, 30.0, 37.0, 60.0])
+    v = rng.normal(size=(5, 22, 3))
+    got = M.interpolate_smooth(70, f, v)
+    flat = v.reshape(5, -1)
+    m = np.empty_like(flat)
+    m[1:-1] = (flat[2:] - flat[:-2]) / (f[2:] - f[:-2])[:, None]
+    m[0], m[-1] = (flat[1] - flat[0]) / (f[1] - f[0]), (flat[-1] - flat[-2]) / (f[-1] - f[-2])
+    t = np.arange(70.0)
+    inside = (t >= f[0]) & (t <= f[-1])
+    want = CubicHermiteSpline(f, flat, m, axis=0)(t[inside]).reshape(-1, 22, 3)
+    np.testing.assert_allclose(got[inside], want, atol=1e-12)
+    np.testing.assert_array_equal(got[: int(f[0])], np.broadcast_to(v[0], (int(f[0]), 22, 3)))
+    np.testing.assert_array_equal(got[int(f[-1]):], np.broadcast_to(v[-1], (70 - int(f[-1]), 22, 3)))
+    for k, fr in enumerate(f.astype(int)):
+        np.testing.assert_allclose(got[fr], v[k], atol=1e-12)
+    two = M.interpolate_smooth(70, f[[0, 3]], v[[0, 3]])
+    np.testing.assert_allclose(two, M.interpolate_held(70, f[[0, 3]], v[[0, 3]]), atol=1e-12)

@@ -355,6 +355,48 @@ pub fn interpolate_held(points: &[(f64, [[f64; 3]; JOINTS])], t: f64) -> [[f64; 
     })
 }
 
+/// Values per joint at frame `t` on a cubic Hermite spline through `points` (`(frame,
+/// value)` in increasing frame order, at least one), held before the first and after the
+/// last: the tangent at a point is the slope from the point before it to the one after
+/// (at the first and the last, their one segment's slope), so the curve has no kink at a
+/// point; with fewer than three points [`interpolate_held`]'s line. Python
+/// `pmg.motion.interpolate_smooth`; the self-check's move toward the keyframes.
+pub fn interpolate_smooth(points: &[(f64, [[f64; 3]; JOINTS])], t: f64) -> [[f64; 3]; JOINTS] {
+    let n = points.len();
+    if n < 3 {
+        return interpolate_held(points, t);
+    }
+    let (first, last) = (&points[0], &points[n - 1]);
+    if t <= first.0 {
+        return first.1;
+    }
+    if t >= last.0 {
+        return last.1;
+    }
+    // the segment fa <= t < fb
+    let i = points.iter().rposition(|(f, _)| *f <= t).unwrap_or(0);
+    let tangent = |k: usize, j: usize, c: usize| {
+        let (lo, hi) = (&points[k.saturating_sub(1)], &points[(k + 1).min(n - 1)]);
+        (hi.1[j][c] - lo.1[j][c]) / (hi.0 - lo.0)
+    };
+    let ((fa, a), (fb, b)) = (&points[i], &points[i + 1]);
+    let h = fb - fa;
+    let u = (t - fa) / h;
+    let (h00, h10) = (
+        (1.0 + 2.0 * u) * (1.0 - u) * (1.0 - u),
+        u * (1.0 - u) * (1.0 - u),
+    );
+    let (h01, h11) = (u * u * (3.0 - 2.0 * u), u * u * (u - 1.0));
+    std::array::from_fn(|j| {
+        std::array::from_fn(|c| {
+            h00 * a[j][c]
+                + h10 * h * tangent(i, j, c)
+                + h01 * b[j][c]
+                + h11 * h * tangent(i + 1, j, c)
+        })
+    })
+}
+
 /// Largest joint distance (metres) between two poses.
 pub fn max_joint_error(a: &Pose, b: &Pose) -> f32 {
     a.iter()
@@ -373,6 +415,43 @@ pub fn max_joint_error(a: &Pose, b: &Pose) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn interpolate_smooth_passes_through_its_points_and_follows_a_parabola() {
+        // x = t^2 / 10 on evenly spaced frames: the central slopes are the parabola's own,
+        // so the inner segments reproduce it exactly (a line would miss it by up to 2.5)
+        let value = |t: f64| -> [[f64; 3]; JOINTS] {
+            std::array::from_fn(|j| [t * t / 10.0, j as f64, -t])
+        };
+        let points: Vec<(f64, [[f64; 3]; JOINTS])> = [0.0, 10.0, 20.0, 30.0]
+            .iter()
+            .map(|&f| (f, value(f)))
+            .collect();
+        for t in 10..=20 {
+            let got = interpolate_smooth(&points, t as f64);
+            let want = value(t as f64);
+            for j in 0..JOINTS {
+                for c in 0..3 {
+                    assert!((got[j][c] - want[j][c]).abs() < 1e-12, "t {t}: {got:?}");
+                }
+            }
+        }
+        for (f, v) in &points {
+            assert_eq!(interpolate_smooth(&points, *f), *v);
+        }
+        assert_eq!(interpolate_smooth(&points, -3.0), points[0].1);
+        assert_eq!(interpolate_smooth(&points, 31.0), points[3].1);
+        // two points: the line
+        let two = &points[1..3];
+        for t in [12.0, 15.5, 19.0] {
+            let (a, b) = (interpolate_smooth(two, t), interpolate_held(two, t));
+            for j in 0..JOINTS {
+                for c in 0..3 {
+                    assert!((a[j][c] - b[j][c]).abs() < 1e-12);
+                }
+            }
+        }
+    }
 
     fn test_pose(yaw: f64, at: [f64; 3]) -> Pose {
         // a T-ish pose facing +Z in its own frame, then rotated by yaw and moved to `at`

@@ -11,7 +11,7 @@
 //! over the hidden frames, shrunk toward an even blend as far as the hidden frames
 //! disagree on it and clipped to [0, 1] ([`fit_trust`]), is the trust. The
 //! output stages then move every generated frame by `1 - w` toward the keyframes'
-//! interpolation ([`blend`]), before the skeleton and the foot lock, so the bones stay
+//! smooth interpolation ([`blend`]), before the skeleton and the foot lock, so the bones stay
 //! rigid, the feet planted and the keyframes met.
 //!
 //! From [`MIN_GIVEN`] keyframes on: with two, hiding one leaves one, and the check would
@@ -181,8 +181,12 @@ pub fn trust_of(keyframes: &[Keyframe], predicted: &[(usize, Pose)]) -> f64 {
     fit_trust(&model, &lerp, &given)
 }
 
-/// Known generated frames moved by `1 - w` toward the interpolation of the given
-/// frames' joints (held beyond the ends); given frames and unknown ones unchanged.
+/// Known generated frames moved by `1 - w` toward the given frames' joints' smooth
+/// interpolation (`motion::interpolate_smooth`, held beyond the ends); given frames and
+/// unknown ones unchanged. Smooth, not the line [`fit_trust`] weighs the model against:
+/// where the motion leans toward its keyframes the spline is nearer the real motion and
+/// has no kink at each keyframe; at the hidden frames (a doubled gap) it overshoots, and
+/// a fit against it trusted the model more (docs/default-model.md).
 pub fn blend(joints: &mut [Joints], given: &[bool], known: &[bool], w: f64) {
     if w >= 1.0 {
         return;
@@ -196,7 +200,7 @@ pub fn blend(joints: &mut [Joints], given: &[bool], known: &[bool], w: f64) {
     }
     for t in 0..joints.len() {
         if known[t] && !given[t] {
-            let l = motion::interpolate_held(&poses, t as f64);
+            let l = motion::interpolate_smooth(&poses, t as f64);
             let p = &mut joints[t];
             for j in 0..JOINTS {
                 for c in 0..3 {
@@ -412,10 +416,11 @@ mod tests {
     }
 
     #[test]
-    fn blend_moves_known_generated_frames_toward_the_interpolation() {
+    fn blend_moves_known_generated_frames_toward_the_smooth_interpolation() {
         let orig: Vec<Joints> = (0..10).map(pose).collect();
         let mut given = vec![false; 10];
         given[2] = true;
+        given[5] = true;
         given[7] = true;
         let mut known = vec![true; 10];
         known[9] = false;
@@ -423,12 +428,16 @@ mod tests {
         blend(&mut j, &given, &known, 1.0);
         assert_eq!(j, orig);
         blend(&mut j, &given, &known, 0.25);
-        let poses = [(2.0, orig[2]), (7.0, orig[7])];
+        let poses = [(2.0, orig[2]), (5.0, orig[5]), (7.0, orig[7])];
         for t in 0..10 {
             if given[t] || !known[t] {
                 assert_eq!(j[t], orig[t]);
             } else {
-                let want = along(&motion::interpolate_held(&poses, t as f64), &orig[t], 0.25);
+                let want = along(
+                    &motion::interpolate_smooth(&poses, t as f64),
+                    &orig[t],
+                    0.25,
+                );
                 for (a, b) in j[t].iter().flatten().zip(want.iter().flatten()) {
                     assert!((a - b).abs() < 1e-12);
                 }

@@ -219,7 +219,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     },
                     "self_check": {
                         "type": ["boolean", "null"], "default": DEFAULT_SELF_CHECK,
-                        "description": "From 3 keyframes on (in a timeline, per window with 3 keyframes of its own): generate once more per keyframe without it (8 of them at most, evenly spread), and move the motion toward the keyframes' linear interpolation as far as the model missed the hidden ones; each sample's `trust` says how far the model was trusted (in a timeline, its windows' lowest). On motion unlike the model's training data this keeps it from being worse than the interpolation; it costs one generation per hidden keyframe. Absent or null means true."
+                        "description": "From 3 keyframes on (in a timeline, per window with 3 keyframes of its own): generate once more per keyframe without it (8 of them at most, evenly spread), and move the motion toward the keyframes' smooth interpolation (a cubic spline through them) as far as the model missed the hidden ones; each sample's `trust` says how far the model was trusted (in a timeline, its windows' lowest). On motion unlike the model's training data this keeps it from being worse than the interpolation; it costs one generation per hidden keyframe. Absent or null means true."
                     }
                 }
             }));
@@ -305,7 +305,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     "keyframes": {"type": "array", "items": {"$ref": "#/components/schemas/KeyframeReport"}},
                     "trust": {
                         "type": "number", "minimum": 0, "maximum": 1,
-                        "description": "The self-check's trust in the model's motion: the motion is the keyframes' interpolation plus this share of the model's difference from it (before the skeleton and the foot lock). 1 when the check did not run (`self_check` false, fewer than 3 keyframes, or a motion of several windows)."
+                        "description": "The self-check's trust in the model's motion: the motion is the keyframes' interpolation plus this share of the model's difference from it (before the skeleton and the foot lock). 1 when the check did not run (`self_check` false or too few keyframes); in a motion of several windows, the lowest of its windows'."
                     },
                     "features": {
                         "type": "array", "items": number_array(feature_dim),
