@@ -240,7 +240,7 @@ def interpolate_smooth(n_frames: int, frames, values) -> np.ndarray:
     passes through every value with no kink in its velocity there; with two frames it is
     :func:`interpolate_held`'s line. The self-check's move toward the keyframes
     (``pmg.selfcheck.blend``): on the real takes, from 4 given frames on, it is nearer
-    them than the line on every set here but one (docs/default-model.md)."""
+    them than the line in 21 of 24 settings (docs/default-model.md)."""
     f = np.asarray(frames, dtype=np.float64)
     v = np.asarray(values, dtype=np.float64)
     if len(f) < 3:
