@@ -1,8 +1,10 @@
 """What each output stage costs in joint error: the stages of ``pmg.output`` run one at a
 time on the same generations, at a fixed self-check trust. At trust 0 the motion before
-the skeleton is the keyframes' interpolation, so the figures say what the skeleton, the
-foot lock and the floor stage cost on lerp itself (docs/default-model.md, "Self-check:
-the trust shrunk toward an even blend").
+the skeleton is the keyframes' smooth interpolation (the spline the self-check leans
+toward, ``pmg.motion.interpolate_smooth``; the line with two keyframes), so the figures
+say what the skeleton, the foot lock and the floor stage cost on it (docs/default-model.md,
+"Self-check: the trust shrunk toward an even blend"; measured there before the spline,
+on the line).
 
     python models/scripts/stage_costs.py --bundle models/bundles/default --data DIR \\
         [--seeds 4] [--placement centred] [--given 4] [--trust 0]

@@ -682,8 +682,8 @@ def test_replay_eval_replays_a_store_from_before_the_self_check_without_it(tmp_p
 def test_stage_costs_runs_the_shipped_output_stages_one_at_a_time():
     """scripts/stage_costs.py: its last stage is pmg.output's canonical joints at the same
     trust (so its per-stage figures decompose what ships); at trust 0 the motion before
-    the skeleton is the given frames' interpolation."""
-    from pmg import selfcheck
+    the skeleton is the given frames' smooth interpolation (pmg.selfcheck.blend's)."""
+    from pmg.motion import interpolate_smooth
     from pmg.output import canonical_joints
 
     S = load_script("stage_costs")
@@ -699,4 +699,4 @@ def test_stage_costs_runs_the_shipped_output_stages_one_at_a_time():
         assert list(cols) == ["blend", "skeleton", "lock", "swings", "floor", "floor_only"]
     blend = S.stage_by_stage(raw, given, 0.0, b.contact_height)["blend"]
     frames = np.nonzero(given)[0]
-    np.testing.assert_allclose(blend, selfcheck.interpolate(len(raw), frames, blend[frames]), atol=1e-12)
+    np.testing.assert_allclose(blend, interpolate_smooth(len(raw), frames, blend[frames]), atol=1e-12)
