@@ -246,15 +246,15 @@ mod tests {
         }
     }
 
-    #[test]
-    fn hidden_requests_leave_out_one_keyframe_each_with_their_own_seed() {
-        let req = GenerateRequest {
+    /// A request of `frames` frames with `n` keyframes, one every `every` frames from 0.
+    fn request_with(frames: usize, n: usize, every: usize) -> GenerateRequest {
+        GenerateRequest {
             text: "a".into(),
             token_ids: vec![1],
-            frames: 40,
-            keyframes: (0..10)
+            frames,
+            keyframes: (0..n)
                 .map(|i| Keyframe {
-                    frame: 4 * i,
+                    frame: every * i,
                     joints: to_f32(&pose(i as u64)),
                 })
                 .collect(),
@@ -269,7 +269,12 @@ mod tests {
             stage_events: true,
             self_check: true,
             trust: vec![0.5],
-        };
+        }
+    }
+
+    #[test]
+    fn hidden_requests_leave_out_one_keyframe_each_with_their_own_seed() {
+        let req = request_with(40, 10, 4);
         let hidden = hidden_requests(&req);
         let frames: Vec<usize> = hidden.iter().map(|(f, _)| *f).collect();
         // 10 keyframes: 8 hidden, indices 0, 1, 3, 4, 5, 6, 8, 9
@@ -292,26 +297,8 @@ mod tests {
     #[test]
     fn a_window_hides_its_own_keyframes_never_its_context() {
         let req = |n: usize| GenerateRequest {
-            text: "a".into(),
-            token_ids: vec![1],
-            frames: 80,
-            keyframes: (0..n)
-                .map(|i| Keyframe {
-                    frame: 3 * i,
-                    joints: to_f32(&pose(i as u64)),
-                })
-                .collect(),
-            stages: 3,
-            steps: 10,
-            guidance: 2.0,
             seed: 9,
-            samples: 1,
-            want_features: false,
-            want_rotations: true,
-            foot_lock: true,
-            stage_events: true,
-            self_check: false,
-            trust: Vec::new(),
+            ..request_with(80, n, 3)
         };
         // 4 context frames (0, 3, 6, 9) and 3 own keyframes (12, 15, 18): the own ones
         // are hidden, each with the seed of its own index
@@ -324,6 +311,7 @@ mod tests {
             assert!(r.keyframes.iter().all(|k| k.frame != *frame));
             assert_eq!(r.seed, hidden_seed(9, i));
             assert!(!r.stage_events && !r.want_rotations && r.trust.is_empty());
+            assert!(!r.self_check && !r.want_features);
         }
         // two own keyframes after the context: too few, as in a request of one window
         assert!(hidden_window_requests(&req(6), 4).is_empty());

@@ -53,41 +53,55 @@ struct CheckRun {
     request: GenerateRequest,
     /// The frame each hidden job leaves out, in job order.
     frames: Vec<usize>,
-    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
-    /// Per hidden job, its result once done.
-    results: Vec<Option<GenerateResult>>,
+    hidden: HiddenJobs,
     started: std::time::Instant,
     /// Keeps the engine's workers through a shutdown until the request's job is queued.
     _hold: Hold,
 }
 
-/// Waits until every job of `jobs` has its result in `results` (indexed by the jobs'
-/// keys); their stage events are skipped (the self-check's hidden jobs make none).
-async fn await_results(
-    engine: &EngineHandle,
-    deadline: Deadline,
-    jobs: &mut StreamMap<usize, ReceiverStream<JobEvent>>,
-    results: &mut [Option<GenerateResult>],
-) -> Result<(), ApiError> {
-    while results.iter().any(Option::is_none) {
-        let event = tokio::time::timeout_at(deadline.at, jobs.next()).await;
-        match event {
-            Err(_) => {
-                return Err(ApiError::DeadlineExceeded {
-                    after: deadline.budget,
-                })
-            }
-            Ok(None) => return Err(dropped(engine, deadline)),
-            Ok(Some((_, JobEvent::Stage(_)))) => {}
-            Ok(Some((i, JobEvent::Done(result)))) => results[i] = Some(result),
-            Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
+/// Self-check hidden jobs in flight (of one request, or of every sample of one timeline
+/// window), and their results as they come, in job order.
+struct HiddenJobs {
+    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
+    results: Vec<Option<GenerateResult>>,
+}
+
+impl HiddenJobs {
+    fn new(receivers: Vec<mpsc::Receiver<JobEvent>>) -> HiddenJobs {
+        HiddenJobs {
+            results: vec![None; receivers.len()],
+            jobs: receivers
+                .into_iter()
+                .map(ReceiverStream::new)
+                .enumerate()
+                .collect(),
         }
     }
-    Ok(())
+
+    /// Waits until every job has its result; their stage events are skipped (hidden
+    /// jobs make none).
+    async fn finish(&mut self, engine: &EngineHandle, deadline: Deadline) -> Result<(), ApiError> {
+        while self.results.iter().any(Option::is_none) {
+            let event = tokio::time::timeout_at(deadline.at, self.jobs.next()).await;
+            match event {
+                Err(_) => {
+                    return Err(ApiError::DeadlineExceeded {
+                        after: deadline.budget,
+                    })
+                }
+                Ok(None) => return Err(dropped(engine, deadline)),
+                Ok(Some((_, JobEvent::Stage(_)))) => {}
+                Ok(Some((i, JobEvent::Done(result)))) => self.results[i] = Some(result),
+                Ok(Some((_, JobEvent::Failed(message)))) => return Err(failed(&message)),
+            }
+        }
+        Ok(())
+    }
 }
 
 /// The trust `hidden` jobs give a request of `keyframes` (`selfcheck::trust_of`): the
-/// frame each left out and its result, whose sample `sample` predicts that frame.
+/// frame each left out and its result, whose sample `sample` predicts that frame. Each
+/// trust is also observed in the `self_check_trust` metric.
 fn trust_from(
     keyframes: &[crate::request::Keyframe],
     hidden: &[(usize, &GenerateResult)],
@@ -106,9 +120,8 @@ fn trust_from(
 /// together, and the window's own jobs they hold back.
 struct WindowCheck {
     /// Per hidden job: its sample and the (window) frame it leaves out.
-    hidden: Vec<(usize, usize)>,
-    jobs: StreamMap<usize, ReceiverStream<JobEvent>>,
-    results: Vec<Option<GenerateResult>>,
+    frames: Vec<(usize, usize)>,
+    hidden: HiddenJobs,
     /// The window's request of each sample, queued with its trust once all are done.
     requests: Vec<GenerateRequest>,
 }
@@ -120,7 +133,7 @@ impl CheckRun {
         let hidden: Vec<(usize, &GenerateResult)> = self
             .frames
             .iter()
-            .zip(&self.results)
+            .zip(&self.hidden.results)
             .filter_map(|(&f, r)| Some((f, r.as_ref()?)))
             .collect();
         (0..self.request.samples)
@@ -274,13 +287,8 @@ pub fn start(
         METRICS.windows.inc();
         Run::Check(Box::new(CheckRun {
             request,
-            results: vec![None; frames.len()],
             frames,
-            jobs: receivers
-                .into_iter()
-                .map(ReceiverStream::new)
-                .enumerate()
-                .collect(),
+            hidden: HiddenJobs::new(receivers),
             started: std::time::Instant::now(),
             _hold: engine.hold(),
         }))
@@ -363,7 +371,7 @@ impl TimelineRun {
             ..options
         };
         let context = self.windows[w].context;
-        let (hidden, jobs): (Vec<(usize, usize)>, Vec<GenerateRequest>) = if self.request.self_check
+        let (frames, jobs): (Vec<(usize, usize)>, Vec<GenerateRequest>) = if self.request.self_check
         {
             requests
                 .iter()
@@ -378,18 +386,13 @@ impl TimelineRun {
             Default::default()
         };
         METRICS.windows.inc();
-        if hidden.is_empty() {
+        if frames.is_empty() {
             return self.queue_window(engine, requests, options);
         }
         let receivers = engine.submit_all(jobs, options).map_err(submit_error)?;
         self.check = Some(WindowCheck {
-            results: vec![None; hidden.len()],
-            hidden,
-            jobs: receivers
-                .into_iter()
-                .map(ReceiverStream::new)
-                .enumerate()
-                .collect(),
+            frames,
+            hidden: HiddenJobs::new(receivers),
             requests,
         });
         Ok(())
@@ -420,7 +423,7 @@ impl TimelineRun {
         let Some(mut check) = self.check.take() else {
             return Ok(());
         };
-        await_results(engine, deadline, &mut check.jobs, &mut check.results).await?;
+        check.hidden.finish(engine, deadline).await?;
         let requests = check
             .requests
             .into_iter()
@@ -428,9 +431,9 @@ impl TimelineRun {
             .map(|(s, request)| {
                 // a window job has one sample: sample 0 of each of its hidden jobs
                 let hidden: Vec<(usize, &GenerateResult)> = check
-                    .hidden
+                    .frames
                     .iter()
-                    .zip(&check.results)
+                    .zip(&check.hidden.results)
                     .filter(|((sample, _), _)| *sample == s)
                     .filter_map(|(&(_, f), r)| Some((f, r.as_ref()?)))
                     .collect();
@@ -503,7 +506,7 @@ async fn check_done(
     deadline: Deadline,
     check: &mut CheckRun,
 ) -> Result<mpsc::Receiver<JobEvent>, ApiError> {
-    await_results(engine, deadline, &mut check.jobs, &mut check.results).await?;
+    check.hidden.finish(engine, deadline).await?;
     let trust = check.trust();
     let request = GenerateRequest {
         trust,
