@@ -92,6 +92,7 @@ __all__ = [
     "lowest_foot_height",
     "mean_lowest_foot",
     "foot_lift",
+    "foot_flips",
     "path_length",
     "motion_quality",
     "walk_prompts",
@@ -285,6 +286,8 @@ def wrist_lift(joints, left: int = LEFT_WRIST, right: int = RIGHT_WRIST) -> tupl
 PLANT_HEIGHT = 0.05  # m: a foot joint below this height in two consecutive frames is planted
 SLIDE_SPEED = 0.5  # m/s: a planted foot moving faster than this is sliding
 LOW_FOOT_JOINTS = FEET  # ankles and feet: the lowest of them is where the motion meets the floor (pmg.floor's)
+FOOT_BONES = ((7, 10), (8, 11))  # ankle -> ball of the foot, left and right
+FLIP_DEGREES = 30.0  # a foot bone turning more than this in one frame (600 deg/s at 20 fps) flips
 BONES = tuple((M.PARENTS[j], j) for j in range(1, M.NUM_JOINTS))  # 21 bones, parent -> joint
 WALK_PROMPT = "a person walks forward"
 TRAVEL_RANGE = (3.0, 12.0)  # m: what the issue wants of a 120-frame WALK_PROMPT
@@ -397,6 +400,21 @@ def foot_lift(motions, feet: Sequence[int] = FOOT_JOINTS, q: float = 95.0) -> fl
                                                for m in _motion_list(motions)]), q))
 
 
+def foot_flips(motions, degrees: float = FLIP_DEGREES) -> float:
+    """The share (percent) of frame pairs and feet, pooled over the motions, in which the foot
+    bone (ankle -> ball, :data:`FOOT_BONES`) turns by more than ``degrees``: a foot that an
+    output stage re-aims badly flips from one frame to the next (the real takes do it too,
+    in kicks and jumps)."""
+    turned = pairs = 0
+    for m in _motion_list(motions):
+        v = np.stack([m[:, b] - m[:, a] for a, b in FOOT_BONES], axis=1)  # [N, 2, 3]
+        v = v / np.maximum(np.linalg.norm(v, axis=-1, keepdims=True), 1e-12)
+        cos = np.clip((v[1:] * v[:-1]).sum(-1), -1.0, 1.0)
+        turned += int((cos < np.cos(np.radians(degrees))).sum())
+        pairs += cos.size
+    return 100.0 * turned / pairs if pairs else float("nan")
+
+
 def path_length(joints) -> float:
     """Length (m) of the root's horizontal (XZ) path: the sum of its per-frame steps."""
     r = _joints(joints)[:, 0, [0, 2]]
@@ -407,7 +425,7 @@ def motion_quality(motions, fps: float = FPS) -> dict:
     """The quality figures of a set of motions, JSON-ready (None where undefined): root and
     all-joint acceleration (m/s^2), planted-foot slide speed (m/s) and share over
     :data:`SLIDE_SPEED`, bone-length variation (percent), lowest foot height (m), foot lift
-    (m, :func:`foot_lift`)."""
+    (m, :func:`foot_lift`), foot flips (percent, :func:`foot_flips`)."""
     ms = _motion_list(motions)
     sl = planted_foot_slide(ms, fps)
     return {"motions": len(ms),
@@ -417,7 +435,8 @@ def motion_quality(motions, fps: float = FPS) -> dict:
             "planted_pairs": sl["planted_pairs"],
             "bone_variation_pct": _r(100.0 * bone_variation(ms)),
             "lowest_foot_m": _r(mean_lowest_foot(ms)),
-            "foot_lift_m": _r(foot_lift(ms))}
+            "foot_lift_m": _r(foot_lift(ms)),
+            "foot_flips_pct": _r(foot_flips(ms))}
 
 
 # --------------------------------------------------------------------------------------------
@@ -917,6 +936,8 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
                              "mean over motions",
             "foot_lift_m": f"95th percentile of the y of joints {FOOT_JOINTS[0]}, {FOOT_JOINTS[1]} (the balls of "
                            "the feet) over every frame of the motions, pooled",
+            "foot_flips_pct": f"share of frame pairs and feet in which the foot bone (ankle -> ball) turns by more "
+                              f"than {FLIP_DEGREES:g} degrees, pooled over the motions, percent",
         },
         "rows": quality_rows,
         "all_given": all_given,
@@ -996,7 +1017,7 @@ def evaluate(model: EvalModel, data_root: str | Path, *, split: str = "test", n_
                      "skate_distance_m": SKATE_DISTANCE, "foot_joints": list(FOOT_JOINTS), "fps": FPS,
                      "control_seeds": control_seeds, "control_frames": control_frames,
                      "plant_height_m": PLANT_HEIGHT, "slide_speed_mps": SLIDE_SPEED,
-                     "low_foot_joints": list(LOW_FOOT_JOINTS), "travel_seeds": travel_seeds,
+                     "low_foot_joints": list(LOW_FOOT_JOINTS), "flip_degrees": FLIP_DEGREES, "travel_seeds": travel_seeds,
                      "travel_frames": travel_frames, "travel_stages": travel_stages},
         "keyframe_error_m": kfe,
         "mpjpe_m": mp,
@@ -1300,18 +1321,21 @@ def _render_quality(ev: dict) -> list[str]:
          "(ankles, feet) over the motion, the mean over motions: above 0 floats, below 0 sinks into the floor.",
          "- **foot lift** (m): the 95th percentile of the heights of the balls of the feet (joints 10, 11) over "
          "every frame, pooled: how high the feet swing (toes flicked up by a badly re-aimed foot bone show here).",
+         f"- **foot flips** (%): the share of consecutive frame pairs and feet in which the foot bone (ankle -> "
+         f"ball) turns by more than {st.get('flip_degrees', FLIP_DEGREES):g} degrees, pooled (a badly re-aimed foot "
+         "flips from one frame to the next; real takes do it in kicks and jumps).",
          "- **kf max** (m): the largest joint error at the given frames.",
          "",
          "Hold and lerp do not depend on K; with one given frame both hold the pose (a motion that does not move).",
          "",
          "| given | motion | MPJPE (cm) | root acc. | all-joint acc. | slide (m/s) | > " + f"{sv} m/s | planted | "
-         "bone var. (%) | lowest foot (m) | foot lift (m) | kf max (m) |",
-         "|---|---|---|---|---|---|---|---|---|---|---|---|"]
+         "bone var. (%) | lowest foot (m) | foot lift (m) | foot flips (%) | kf max (m) |",
+         "|---|---|---|---|---|---|---|---|---|---|---|---|---|"]
 
     def cells(r, kf=True):
         return (f"{_f(r['root_accel_mps2'], 2)} | {_f(r['joint_accel_mps2'], 2)} | {_f(r['slide_speed_mps'], 3)} | "
                 f"{_f(r['slide_share'], 3)} | {r['planted_pairs']} | {_f(r['bone_variation_pct'], 3)} | "
-                f"{_f(r['lowest_foot_m'], 3)} | {_f(r.get('foot_lift_m'), 3)} | "
+                f"{_f(r['lowest_foot_m'], 3)} | {_f(r.get('foot_lift_m'), 3)} | {_f(r.get('foot_flips_pct'), 2)} | "
                 + (f"{r['keyframe_error_max_m']:.1e}" if kf and r.get("keyframe_error_max_m") is not None else "-")
                 + " |")
 

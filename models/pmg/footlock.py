@@ -52,7 +52,27 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    (pmg-quality's first replication, cached) went from 0.061 to 0.049 and the CMU
    windows' slide at K = 1 from 0.131 to 0.124 m/s; the Bandai slide rose from 0.165 to
    0.191 (real 0.214) and the all-joint acceleration from 5.40 to 5.79 m/s^2 (real
-   4.25, 7.03 with the 3-frame lock);
+   4.25, 7.03 with the 3-frame lock). The ankle's own contact counts here only where the
+   ball's is off (the heel alone on the floor); where the ball is in contact the ankle
+   goes where the ball's lock carries it (``d_ankle`` is 0 there, but for the fade of
+   step 3). Why: a heel span of its own, pinned at its mean or at a keyframe's ankle while
+   the ball's pin moved from one keyframe's position to the next (or the reach rule sent
+   it to a new pin), set the ankle up to 40 cm from where the foot bone could reach the
+   pinned ball, and the re-aimed bone flipped the foot: on HumanML3D's clip 012314 with 4
+   evenly spaced given frames the ball of the foot went 10.3 -> 6.7 -> 0.0 -> 7.1 cm high
+   over three frames of a crouch. Measured on cached generations (K = 3, the shipped
+   output stages replayed; a flip, ``pmg.evaluate.foot_flips``: a foot bone turning more
+   than 30 degrees in one frame, which the real takes also do in kicks and jumps): at 4
+   given frames, flips on
+   012314 centred 47 -> 0 (real 4, 4 placements), 012314 over 20 placements 43 -> 1 (real
+   20), the HumanML3D pair 000000 + 000612 over 10 placements 20 -> 1 (real 10), the CMU
+   windows 14 -> 8 (real 78), the Bandai test takes 20 -> 21 (real 56); the ball's
+   planted slide fell (Bandai 0.123 -> 0.113 m/s, real 0.214; CMU 0.039 -> 0.032, real
+   0.072), the ankle's (below 10 cm) rose to about the real takes' (Bandai 0.023 -> 0.044,
+   real 0.035; CMU 0.030 -> 0.045, real 0.077), joint error within 0.05 cm but 012314
+   centred, 24.69 -> 23.78 cm (and 60.63 -> 60.74 at 2 given frames). On 012314 centred the
+   ball's slide rose, 0.346 -> 0.456 m/s (real 0.306): the feet that flipped up before now
+   stand on the floor and count as planted (docs/default-model.md);
 5. two-bone IK puts the ankle on its target with the hip fixed, thigh and shin lengths
    kept and the knee in the plane of hip, target and the old knee (the knee keeps
    pointing where it pointed); the foot bone then points at its target with its length
@@ -283,7 +303,8 @@ def lock_feet(joints: np.ndarray, contact: np.ndarray, given: np.ndarray, length
         wf, df = lock_targets(out[:, foot], contact[:, cf], given, out[:, hip], leg + lengths[:, foot])
         carried = out[:, ankle].copy()  # the ankle where the ball's lock carries it (step 4)
         carried[:, [0, 2]] += df
-        wa, da = lock_targets(carried, contact[:, ca], given, out[:, hip], leg)
+        heel = np.where(contact[:, cf] > CONTACT_ON, 0.0, contact[:, ca])  # pinned on its own: heel only
+        wa, da = lock_targets(carried, heel, given, out[:, hip], leg)
         for t in np.nonzero((wa > 0) | (wf > 0))[0]:
             ta = out[t, ankle].copy()
             tf = out[t, foot].copy()

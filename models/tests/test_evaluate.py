@@ -243,7 +243,8 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     q = ev["quality"]
     for g in (1, 2, 4, 8):
         r = q["rows"][f"given_{g}"]
-        for f in ("root_accel_mps2", "joint_accel_mps2", "bone_variation_pct", "lowest_foot_m", "foot_lift_m"):
+        for f in ("root_accel_mps2", "joint_accel_mps2", "bone_variation_pct", "lowest_foot_m", "foot_lift_m",
+                  "foot_flips_pct"):
             assert r["pmg_k1"][f] == r["pmg_k3"][f] == r["lerp"][f]
         assert r["pmg_k1"]["keyframe_error_max_m"] == 0.0 and r["hold"]["keyframe_error_max_m"] == 0.0
         assert r["pmg_k1"]["mpjpe_m"] == ev["mpjpe_m"][f"given_{g}"]["pmg_k1"]
@@ -254,6 +255,7 @@ def test_evaluate_wiring_with_a_stub_model(synth):
     assert q["real"]["bone_variation_pct"] == pytest.approx(100 * E.bone_variation(reals), abs=1e-4)
     assert q["real"]["lowest_foot_m"] == pytest.approx(E.mean_lowest_foot(reals), abs=1e-4)
     assert q["real"]["foot_lift_m"] == pytest.approx(E.foot_lift(reals), abs=1e-4)
+    assert q["real"]["foot_flips_pct"] == pytest.approx(E.foot_flips(reals), abs=1e-4)
     # with one given frame lerp holds the pose: no acceleration
     assert q["rows"]["given_1"]["lerp"]["root_accel_mps2"] == 0.0
     # text-only travel: the stub walks 1 m/s along +Z, so 40 frames -> 2 m, path 2 m

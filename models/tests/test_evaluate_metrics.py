@@ -162,6 +162,23 @@ def test_foot_lift_is_a_percentile_of_the_balls_of_the_feet_pooled():
     assert E.motion_quality(j)["foot_lift_m"] == pytest.approx(round(np.percentile(pooled, 95), 4))
 
 
+def test_foot_flips_count_the_foot_bone_turns_over_the_limit():
+    n = 11
+    j = _rest(n)
+    # the left foot bone turns 10 degrees per frame about the vertical, then 45 once
+    angles = np.radians(np.r_[10.0 * np.arange(6), 50.0 + 45.0 + 10.0 * np.arange(5)])
+    j[:, 10] = j[:, 7] + 0.15 * np.stack([np.sin(angles), np.zeros(n), np.cos(angles)], -1)
+    j[:, 11] = j[:, 8] + [0.0, -0.05, 0.14]  # the right one stays still
+    assert E.foot_flips(j) == pytest.approx(100.0 * 1 / (2 * (n - 1)))
+    assert E.foot_flips(j, degrees=50.0) == 0.0
+    assert E.foot_flips(j, degrees=5.0) == pytest.approx(100.0 * (n - 1) / (2 * (n - 1)))
+    # pooled over motions: a still second motion halves the share
+    still = j.copy()
+    still[:, 10] = still[:, 7] + [0.0, -0.05, 0.14]
+    assert E.foot_flips([j, still]) == pytest.approx(100.0 * 1 / (4 * (n - 1)))
+    assert E.motion_quality(j)["foot_flips_pct"] == pytest.approx(round(100.0 / 20, 4))
+
+
 def test_path_length_and_travel():
     j = _rest(5)
     corners = np.array([[0, 0], [1, 0], [1, 1], [0, 1], [0, 0]], dtype=np.float64)  # a 1 m square, back home

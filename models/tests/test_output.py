@@ -201,6 +201,33 @@ def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
     assert footlock.BRIDGE + 14 < n
 
 
+def test_a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned():
+    n = 30
+    pose = _pose()
+    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += 0.005 * np.arange(n)[:, None]  # the whole body slides 5 mm per frame
+    given = np.zeros(n, bool)
+    given[[4, 24]] = True
+    contact = np.zeros((n, 4))
+    contact[2:28, 1] = 1.0  # the left ball in contact throughout, keyframes at both ends:
+    contact[8:20, 0] = 1.0  # its pin is the keyframes' line, the track itself; the heel too
+    out = footlock.lock_feet(joints, contact, given, lens)
+    # the heel follows the ball, which is on its pin already between the keyframes: nothing
+    # moves there; pinned on its own (at its mean over 8..19) it was 3 cm off the foot the
+    # ball allows, and the foot turned
+    np.testing.assert_allclose(out[4:25], joints[4:25], atol=1e-9)
+    # the heel alone on the floor (the ball's channel off) is pinned at its mean XZ (the
+    # body sliding 1 mm per frame: the synthetic leg is straight, and reaches no farther)
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += 0.001 * np.arange(n)[:, None]
+    contact[:, 1] = 0.0
+    out = footlock.lock_feet(joints, contact, given, lens)
+    mean = joints[8:20, 7][:, [0, 2]].mean(axis=0)
+    np.testing.assert_allclose(out[8:20, 7][:, [0, 2]], np.repeat(mean[None], 12, 0), atol=1e-6)
+    np.testing.assert_allclose(bone_lengths(out)[:, 1:], lens[:, 1:], atol=1e-9)
+
+
 def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
     h = (0.12, 0.05, 0.12, 0.05)
     level = -0.1

@@ -27,7 +27,10 @@
 //! track the ball's lock carries it to, and its displacement is added on top (a ball
 //! that is not pinned follows its pinned ankle): locked each on its own track, the two
 //! pins of one foot were often 25 to 30 cm apart and the re-aimed foot bone flicked the
-//! toes up. Two-bone IK then puts the ankle on its target with
+//! toes up. The ankle is in contact for this only where the ball is not (the heel alone
+//! on the floor); where the ball is, the ankle goes where the ball's lock carries it:
+//! a heel span of its own, its pin a mean or a keyframe's, set the ankle up to 40 cm
+//! from where the foot bone could reach the pinned ball, and the foot flipped. Two-bone IK then puts the ankle on its target with
 //! the hip fixed and thigh and shin lengths kept, the knee in the plane of hip, target
 //! and the old knee; the foot bone points at its target with its length kept. Heights
 //! are left as they are, bones stay rigid, and frames where
@@ -355,7 +358,13 @@ pub fn lock_feet(
             .zip(&df)
             .map(|(p, d)| [p[ankle][0] + d[0], p[ankle][1], p[ankle][2] + d[1]])
             .collect();
-        let (wa, da) = lock_targets(&carried, &channel(ca), given, &hips, &leg);
+        // the ankle is pinned on its own only where the ball is not in contact (the heel
+        // alone on the floor); else it goes where the ball's lock carries it
+        let heel: Vec<f64> = contact
+            .iter()
+            .map(|k| if k[cf] > CONTACT_ON { 0.0 } else { k[ca] })
+            .collect();
+        let (wa, da) = lock_targets(&carried, &heel, given, &hips, &leg);
         for (t, p) in out.iter_mut().enumerate() {
             if wa[t] <= 0.0 && wf[t] <= 0.0 {
                 continue;
@@ -543,6 +552,53 @@ mod tests {
         // no contact anywhere: nothing moves
         let none = lock_feet(&joints, &vec![[0.0; 4]; n], &given, &lens);
         assert_eq!(none, joints);
+    }
+
+    #[test]
+    fn a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned() {
+        let n = 30;
+        let reference = bone_lengths(&REFERENCE_SKELETON);
+        let lens = vec![reference; n];
+        // a pose sliding 5 mm/frame along X, keyframes at frames 4 and 24
+        let joints: Vec<Joints> = (0..n)
+            .map(|t| bent_pose([0.005 * t as f64, 0.95, 0.0]))
+            .collect();
+        let mut given = vec![false; n];
+        given[4] = true;
+        given[24] = true;
+        let mut contact = vec![[0.0; 4]; n];
+        for c in contact.iter_mut().take(28).skip(2) {
+            c[1] = 1.0; // the left ball throughout: its pin is the keyframes' line, its track
+        }
+        for c in contact.iter_mut().take(20).skip(8) {
+            c[0] = 1.0; // and the left heel
+        }
+        // the heel follows the ball, on its pin already between the keyframes: nothing
+        // moves there (pinned on its own, at its mean, it was 3 cm off and the foot turned)
+        let out = lock_feet(&joints, &contact, &given, &lens);
+        for t in 4..25 {
+            for j in 0..JOINTS {
+                for c in 0..3 {
+                    assert!((out[t][j][c] - joints[t][j][c]).abs() < 1e-9, "{t} {j}");
+                }
+            }
+        }
+        // the heel alone on the floor is pinned at its mean XZ over its span
+        for c in contact.iter_mut() {
+            c[1] = 0.0;
+        }
+        let out = lock_feet(&joints, &contact, &given, &lens);
+        let mean = |c: usize| (8..20).map(|t| joints[t][7][c]).sum::<f64>() / 12.0;
+        for (t, p) in out.iter().enumerate().take(20).skip(8) {
+            assert!(
+                (p[7][0] - mean(0)).abs() < 1e-6 && (p[7][2] - mean(2)).abs() < 1e-6,
+                "{t}"
+            );
+            let l = pose_bone_lengths(p);
+            for j in [4usize, 7, 10] {
+                assert!((l[j] - reference[j]).abs() < 1e-9, "{t} {j}");
+            }
+        }
     }
 
     #[test]
