@@ -75,13 +75,20 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   start);
 - the root-relative pose (ric) of generated frames is smoothed over time (``pmg.smooth``:
   the ric channels jitter from frame to frame), then moved by each given frame's
-  mismatch (its pose minus its nearest generated neighbour's), linearly between two given
-  frames and fading out over 1 s beyond the first and the last (``anchor_poses``): without
-  it the motion jumps into each keyframe (7.4 cm per frame at the given frames against 3.9
-  in the real takes, at 6,000 steps; 4.4 with a 0.5 s fade). Spread over the whole span
-  and 1 s beyond the ends rather than faded over 0.5 s, it took the CMU windows' error
-  from 41.6 to 40.9 cm at 2 given frames and 24.0 to 23.4 at 4 (Bandai: 16.2 and 8.0
-  either way).
+  mismatch (its pose minus the mean of its two generated neighbours', or minus its one
+  neighbour's), spread between two given frames and fading out over 1 s beyond the first
+  and the last (``anchor_poses``): without it the motion jumps into each keyframe (7.4 cm
+  per frame at the given frames against 3.9 in the real takes, at 6,000 steps; 4.4 with a
+  0.5 s fade). Spread over the whole span and 1 s beyond the ends rather than faded over
+  0.5 s, it took the CMU windows' error from 41.6 to 40.9 cm at 2 given frames and 24.0
+  to 23.4 at 4 (Bandai: 16.2 and 8.0 either way). The mismatch used to be taken against
+  the next frame alone and spread linearly: the frame after a keyframe then stood on the
+  keyframe's pose, and the correction's slope changed at it, a hitch at every keyframe.
+  The all-joint acceleration at a given frame and the frames next to it (4 given frames,
+  K = 3, cached generations replayed) went from 7.87 to 6.13 m/s^2 on the Bandai test
+  takes (real 4.45, elsewhere 4.24) and from 7.11 to 6.07 on the CMU windows, centred
+  (real 3.90), the joint error from 6.89 to 6.71 and 13.54 to 13.50 cm
+  (docs/default-model.md);
 
 A given frame's velocity and height dims are not part of what it carries (they are the
 mean after de-normalization), so a given frame uses those of its nearest generated
@@ -361,16 +368,23 @@ def neighbour(given: np.ndarray, a: int) -> int | None:
     return None
 
 
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     """Root-relative poses [n, 21, 3] (ric) of one run, each generated frame moved by the
-    given frames' mismatches so that the motion runs into every keyframe instead of
-    jumping to it. The mismatch at a given frame a is its pose minus the nearest
-    generated neighbour's (a+1, else a-1), the pose plus its velocity when the frame on
-    a's other side is given too (consecutive given frames, e.g. a timeline window's
-    context, say how the motion moves: the neighbour continues it); it is added with
-    weight ``1 - |t - a| / L`` (clipped at 0), ``L`` = the distance to the next (previous)
-    given frame, POSE_FADE_OUT beyond the last (first): between two given frames the
-    corrections are linear and their weights sum to 1."""
+    given frames' mismatches so that the motion runs through every keyframe instead of
+    jumping to it. The mismatch at a given frame a with generated frames on both sides is
+    its pose minus the mean of theirs: both are moved alike, so the motion passes through
+    a with the model's velocity there instead of stopping at it. With one generated
+    neighbour nb it is a's pose minus nb's, plus a's velocity when the frame on a's other
+    side is given too (consecutive given frames, e.g. a timeline window's context, say
+    how the motion moves: the neighbour continues it). It is added with weight ``1 -
+    S(|t - a| / L)``, ``S(u) = u^2 (3 - 2 u)`` on [0, 1] and ``L`` the distance to the next
+    (previous) given frame, POSE_FADE_OUT beyond the last (first): flat at a, so the
+    correction adds no kink there, and between two given frames the weights sum to 1."""
     n = len(ric)
     out = ric.copy()
     anchors = [int(a) for a in np.nonzero(given)[0]]
@@ -378,10 +392,14 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
         return out
     err = {}
     for a in anchors:
-        nb = neighbour(given, a)
-        if nb is None:
+        sides = [t for t in (a - 1, a + 1) if 0 <= t < n and not given[t]]
+        if len(sides) == 2:
+            err[a] = ric[a] - 0.5 * (ric[a - 1] + ric[a + 1])
+            continue
+        if not sides:
             err[a] = np.zeros_like(ric[a])
             continue
+        nb = sides[0]
         # a given frame on a's other side gives the motion's velocity: the neighbour
         # should continue it, not stop at a's pose
         other = 2 * a - nb
@@ -392,11 +410,11 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
     nxt = {a: b for a, b in zip(anchors[:-1], anchors[1:])}
     prv = {b: a for a, b in nxt.items()}
     for a in anchors:
-        # linear to the next / previous anchor, over POSE_FADE_OUT frames beyond the ends
+        # to the next / previous anchor, over POSE_FADE_OUT frames beyond the ends
         after = nxt[a] - a if a in nxt else POSE_FADE_OUT
         before = a - prv[a] if a in prv else POSE_FADE_OUT
-        w = np.where(t >= a, 1 - (t - a) / after, 1 - (a - t) / before)
-        corr += np.clip(w, 0, 1)[:, None, None] * err[a]
+        w = 1.0 - _smoothstep(np.where(t >= a, (t - a) / after, (a - t) / before))
+        corr += w[:, None, None] * err[a]
     gen = ~given
     out[gen] = ric[gen] + corr[gen]
     return out

@@ -380,6 +380,11 @@ def test_output_meets_keyframes_and_is_rigid():
     np.testing.assert_allclose(lens, np.repeat(bone_lengths(joints[3])[None, 1:], n, 0), atol=1e-5)
 
 
+def _ease(u: float) -> float:
+    """The smoothstep u^2 (3 - 2u) the pose anchoring's weights follow."""
+    return u * u * (3 - 2 * u)
+
+
 def test_pose_anchoring_runs_into_the_keyframes_and_fades():
     rng = np.random.default_rng(5)
     n = 70
@@ -388,25 +393,35 @@ def test_pose_anchoring_runs_into_the_keyframes_and_fades():
     given[[5, 12, 35]] = True
     out = decode.anchor_poses(ric, given)
     np.testing.assert_array_equal(out[given], ric[given])  # given frames untouched
-    e5, e12, e35 = ric[5] - ric[6], ric[12] - ric[13], ric[35] - ric[36]
-    # between two given frames the weights are linear over the whole span and sum to 1
-    np.testing.assert_allclose(out[9] - ric[9], (3 / 7) * e5 + (4 / 7) * e12, atol=1e-12)
-    np.testing.assert_allclose(out[20] - ric[20], (15 / 23) * e12 + (8 / 23) * e35, atol=1e-12)
+    # each mismatch: the keyframe's pose minus the mean of its two generated neighbours'
+    e5, e12, e35 = (ric[a] - 0.5 * (ric[a - 1] + ric[a + 1]) for a in (5, 12, 35))
+    # between two given frames the weights ease over the whole span and sum to 1
+    np.testing.assert_allclose(out[9] - ric[9], (1 - _ease(4 / 7)) * e5 + _ease(4 / 7) * e12, atol=1e-12)
+    np.testing.assert_allclose(out[20] - ric[20], (1 - _ease(8 / 23)) * e12 + _ease(8 / 23) * e35, atol=1e-12)
     # beyond the first and the last given frame the mismatch fades over POSE_FADE_OUT frames
     fade = decode.POSE_FADE_OUT
-    np.testing.assert_allclose(out[36] - ric[36], (1 - 1 / fade) * e35, atol=1e-12)
-    np.testing.assert_allclose(out[0] - ric[0], (1 - 5 / fade) * e5, atol=1e-12)
+    np.testing.assert_allclose(out[36] - ric[36], (1 - _ease(1 / fade)) * e35, atol=1e-12)
+    np.testing.assert_allclose(out[0] - ric[0], (1 - _ease(5 / fade)) * e5, atol=1e-12)
     far = np.arange(35 + fade, n)
     assert len(far) and np.array_equal(out[far], ric[far])
-    # a pose that does not move becomes the linear interpolation of two keyframes
+    # a pose that does not move eases from one keyframe to the next
     still = np.repeat(ric[:1], n, axis=0)
     still[5], still[12] = ric[5], ric[12]
     g2 = np.isin(np.arange(n), [5, 12])
-    lerp = still.copy()
+    eased = still.copy()
     for t in range(6, 12):
-        s = (t - 5) / 7
-        lerp[t] = (1 - s) * ric[5] + s * ric[12]
-    np.testing.assert_allclose(decode.anchor_poses(still, g2)[6:12], lerp[6:12], atol=1e-12)
+        s = _ease((t - 5) / 7)
+        eased[t] = (1 - s) * ric[5] + s * ric[12]
+    np.testing.assert_allclose(decode.anchor_poses(still, g2)[6:12], eased[6:12], atol=1e-12)
+    # a motion at 1 cm per frame through a keyframe 5 cm off it goes into and out of the
+    # keyframe near that pace, eased by S(1/10) of the 5 cm (the frame after a keyframe
+    # used to stand on its pose: 2.4 and -0.4 cm per frame)
+    moving = ric[:1] + 0.01 * np.arange(n)[:, None, None]
+    g3 = np.isin(np.arange(n), [10, 20, 30])
+    moving[20] += 0.05
+    out = decode.anchor_poses(moving, g3)
+    np.testing.assert_allclose(out[20] - out[19], 0.01 + _ease(0.1) * 0.05, atol=1e-12)
+    np.testing.assert_allclose(out[21] - out[20], 0.01 - _ease(0.1) * 0.05, atol=1e-12)
 
 
 def test_a_span_leaving_a_consecutive_pair_keeps_its_velocity():
@@ -712,7 +727,8 @@ def test_consecutive_given_frames_carry_their_velocity_into_the_generated_frames
     ric[:5] += np.arange(5)[:, None, None] * vel
     out = decode.anchor_poses(ric, given)
     e = ric[4] + vel - ric[5]
-    np.testing.assert_allclose(out[5] - ric[5], (1 - 1 / decode.POSE_FADE_OUT) * e, atol=1e-12)
+    u = 1 / decode.POSE_FADE_OUT
+    np.testing.assert_allclose(out[5] - ric[5], (1 - u * u * (3 - 2 * u)) * e, atol=1e-12)
 
 
 def _rotated_bones(ric: np.ndarray, deg: float) -> np.ndarray:

@@ -34,9 +34,10 @@
 //! - with no given frame, frame 0 is at the XZ origin with yaw 0;
 //! - the root-relative pose (ric) of generated frames is smoothed over time
 //!   ([`smooth`]: the channels jitter from frame to frame), then moved by each given
-//!   frame's mismatch (its pose minus its nearest generated neighbour's), linearly
-//!   between two given frames and fading out over `POSE_FADE_OUT` frames beyond the
-//!   ends, so that the motion runs into each keyframe instead of jumping to it.
+//!   frame's mismatch (its pose minus the mean of its two generated neighbours', or
+//!   minus its one neighbour's), easing between two given frames and fading out over
+//!   `POSE_FADE_OUT` frames beyond the ends, so that the motion runs through each
+//!   keyframe with the model's velocity instead of jumping to it or stopping on it.
 //!
 //! A given frame's velocity and height dims are not part of what it carries, so it
 //! uses those of its nearest generated neighbour (the next frame first). Two
@@ -96,18 +97,33 @@ pub fn neighbour(given: &[bool], a: usize) -> Option<usize> {
     }
 }
 
+/// The smoothstep `u^2 (3 - 2u)` of u clipped to [0, 1].
+fn smoothstep(u: f64) -> f64 {
+    let u = u.clamp(0.0, 1.0);
+    u * u * (3.0 - 2.0 * u)
+}
+
 /// The ric of every frame with each run's generated frames smoothed ([`smooth`]), then
-/// moved by its given frames' mismatches (`pmg.decode.anchor_poses`): weight
-/// `1 - |t - a| / L` clipped at 0, `L` = the distance to the next / previous given
-/// frame, `POSE_FADE_OUT` beyond the last / first.
+/// moved by its given frames' mismatches (`pmg.decode.anchor_poses`): a given frame's
+/// pose minus the mean of its two generated neighbours' (both move alike, so the motion
+/// passes through it with the model's velocity), or minus its one neighbour's; weight
+/// `1 - smoothstep(|t - a| / L)`, `L` = the distance to the next / previous given
+/// frame, `POSE_FADE_OUT` beyond the last / first (flat at a: no kink there).
 fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
     let mut ric: Vec<Ric> = (0..given.len()).map(|t| ric_of(raw, t)).collect();
     for (lo, hi) in runs(known) {
         smooth::smooth_poses(&mut ric[lo..hi], &given[lo..hi]);
         let anchors: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
+        let generated = |t: usize| (lo..hi).contains(&t) && !given[t];
         let err: Vec<Ric> = anchors
             .iter()
             .map(|&a| {
+                if a > 0 && generated(a - 1) && generated(a + 1) {
+                    let (l, r) = (&ric[a - 1], &ric[a + 1]);
+                    return std::array::from_fn(|j| {
+                        std::array::from_fn(|c| ric[a][j][c] - 0.5 * (l[j][c] + r[j][c]))
+                    });
+                }
                 let Some(nb) = neighbour(&given[lo..hi], a - lo).map(|nb| nb + lo) else {
                     return [[0.0; 3]; JOINTS - 1];
                 };
@@ -127,19 +143,19 @@ fn anchored_ric(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Ric> {
         for t in (lo..hi).filter(|&t| !given[t]) {
             let mut corr = [[0.0f64; 3]; JOINTS - 1];
             for (i, &a) in anchors.iter().enumerate() {
-                // linear to the next / previous anchor, POSE_FADE_OUT beyond the ends
+                // to the next / previous anchor, POSE_FADE_OUT beyond the ends
                 let after = anchors.get(i + 1).map_or(POSE_FADE_OUT, |&b| b - a);
                 let before = if i > 0 {
                     a - anchors[i - 1]
                 } else {
                     POSE_FADE_OUT
                 };
-                let w = if t >= a {
-                    1.0 - (t - a) as f64 / after as f64
+                let u = if t >= a {
+                    (t - a) as f64 / after as f64
                 } else {
-                    1.0 - (a - t) as f64 / before as f64
+                    (a - t) as f64 / before as f64
                 };
-                let w = w.clamp(0.0, 1.0);
+                let w = 1.0 - smoothstep(u);
                 for (cj, ej) in corr.iter_mut().zip(&err[i]) {
                     for (c, e) in cj.iter_mut().zip(ej) {
                         *c += w * e;
@@ -529,6 +545,31 @@ mod tests {
         assert!((wrap(-3.0 * PI / 2.0) - PI / 2.0).abs() < 1e-12);
         assert!((wrap(0.3) - 0.3).abs() < 1e-15);
         assert!((wrap(PI) + PI).abs() < 1e-12, "pi maps to -pi");
+    }
+
+    #[test]
+    fn a_pose_moving_through_a_keyframe_keeps_its_velocity_there() {
+        // every ric coordinate moves 1 cm per frame; the keyframe at 20 puts it 5 cm off
+        let n = 41;
+        let mut raw = frames(n);
+        for t in 0..n {
+            for d in RIC..RIC + 3 * (JOINTS - 1) {
+                let off = if t == 20 { 0.05 } else { 0.0 };
+                set(&mut raw, t, d, 0.01 * t as f64 + 0.001 * d as f64 + off);
+            }
+        }
+        let given: Vec<bool> = (0..n).map(|t| t == 10 || t == 20 || t == 30).collect();
+        let ric = anchored_ric(&raw, &given, &vec![true; n]);
+        for d in 0..3 * (JOINTS - 1) {
+            let (j, c) = (d / 3, d % 3);
+            // into and out of the keyframe near the model's 1 cm per frame, not fast into
+            // it and stopped on it (the rule before: 2.4 and -0.4 cm)
+            let into = ric[20][j][c] - ric[19][j][c];
+            let out = ric[21][j][c] - ric[20][j][c];
+            assert!((into - 0.01).abs() < 0.002, "{j} {c}: {into}");
+            assert!((out - 0.01).abs() < 0.002, "{j} {c}: {out}");
+            assert_eq!(ric[20][j][c], at(&raw, 20, RIC + d), "a keyframe stays");
+        }
     }
 
     #[test]
