@@ -15,13 +15,16 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    contact run, which the reach rule (step 2) then cut, so the foot slid to its next pin
    along the floor during what was a step;
 2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
-   given frame; else at the given frames' positions (so a keyframe is never moved),
-   held before the first and after the last and moving linearly from one to the next
-   (a keyframe is a pose of the user's take: where its feet stand is fact, and with
-   one pin the foot jumped to each later keyframe and back). Heights are left as they
-   are. (A pin at the point nearest the mean that the leg reaches throughout the span
-   kept more spans whole and the slide fell, but the FID of text-only motions rose from
-   0.097 to 0.117: docs/default-model.md.) A pin the leg cannot reach from the hip at some
+   given frame and none is next to it; else at those given frames' positions (so a
+   keyframe is never moved), held before the first and after the last and moving
+   linearly from one to the next (a keyframe is a pose of the user's take: where its
+   feet stand is fact, and with one pin the foot jumped to each later keyframe and
+   back). A given frame just before or after a span counts as next to it: pinned at
+   its mean, the foot jumped from the keyframe's position to the mean in one frame, a
+   hitch at the keyframe (docs/default-model.md, "Foot pins next to a keyframe").
+   Heights are left as they are. (A pin at the point nearest the mean that the leg
+   reaches throughout the span kept more spans whole and the slide fell, but the FID of
+   text-only motions rose from 0.097 to 0.117: docs/default-model.md.) A pin the leg cannot reach from the hip at some
    frame k of its span (farther than thigh + shin for the ankle, + the foot bone for the
    ball of the foot) ends the span before k, and the rest of it is a new span from k +
    2 BLEND (the foot goes from the first pin to the next over the gap, step 3; when k
@@ -130,9 +133,9 @@ REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
 
 def _pins(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
     """A span's pin per frame [hi - lo, 2]: the mean XZ over the span when it holds no
-    given frame; else the given frames' XZ, held before the first and after the last and
-    linear between two of them."""
-    g = [t for t in range(lo, hi) if given[t]]
+    given frame and none is next to it (frame lo - 1 or hi); else those given frames' XZ,
+    held before the first and after the last and linear between two of them."""
+    g = [t for t in range(max(lo - 1, 0), min(hi + 1, len(p))) if given[t]]
     if not g:
         return np.repeat(p[lo:hi][:, [0, 2]].mean(axis=0)[None], hi - lo, axis=0)
     t = np.arange(lo, hi)

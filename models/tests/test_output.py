@@ -228,6 +228,29 @@ def test_a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned()
     np.testing.assert_allclose(bone_lengths(out)[:, 1:], lens[:, 1:], atol=1e-9)
 
 
+def test_a_span_next_to_a_given_frame_is_pinned_where_the_keyframe_has_the_foot():
+    n = 30
+    pose = _pose()
+    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += 0.001 * np.arange(n)[:, None]  # sliding 1 mm per frame (a straight leg)
+    given = np.zeros(n, bool)
+    given[5] = True
+    contact = np.zeros((n, 4))
+    contact[6:12, 1] = 1.0  # the left ball from the frame after the keyframe on
+    out = footlock.lock_feet(joints, contact, given, lens)
+    # at the keyframe's ball position, not at the span's mean 3.5 mm on
+    np.testing.assert_allclose(out[6:12, 10][:, [0, 2]], np.repeat(joints[5:6, 10][:, [0, 2]], 6, 0), atol=1e-9)
+    np.testing.assert_array_equal(out[5], joints[5])
+    # one frame before a span counts the same
+    contact[:] = 0.0
+    contact[6:12, 1] = 1.0
+    given[:] = False
+    given[12] = True
+    out = footlock.lock_feet(joints, contact, given, lens)
+    np.testing.assert_allclose(out[6:12, 10][:, [0, 2]], np.repeat(joints[12:13, 10][:, [0, 2]], 6, 0), atol=1e-9)
+
+
 def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
     h = (0.12, 0.05, 0.12, 0.05)
     level = -0.1

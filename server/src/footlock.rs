@@ -11,11 +11,13 @@
 //! the floor unlocked, most of the slide on clips the model never saw), except in the
 //! channel's [`swings`]; each span
 //! pins the joint's XZ at its mean over the span, or, when the span holds given
-//! frames, at their positions (so a keyframe never moves): held before the first and
-//! after the last, linear from one to the next. A pin the leg cannot reach from the
-//! hip at some frame k of its span (farther than thigh + shin for the ankle, plus the
-//! foot bone for the ball of the foot) ends the span before k, and the rest becomes a
-//! new span from k + 2 [`BLEND`] (a span out of reach at its first frame is halved):
+//! frames or one lies just before or after it, at their positions (so a keyframe never
+//! moves, and a foot planted next to one stays where the keyframe has it): held before
+//! the first and after the last, linear from one to the next. A pin the leg cannot
+//! reach from the hip at some frame k of its span (farther than thigh + shin for the
+//! ankle, plus the foot bone for the ball of the foot) ends the span before k, and the
+//! rest becomes a new span from k + 2 [`BLEND`] (a span out of reach at its first
+//! frame is halved):
 //! where keyframes carry the body away over a planted foot, the foot lets go instead of
 //! dragging the leg out straight behind it. The joint's XZ displacement is `pin - p`
 //! inside a span and 0 at every given frame; between two such anchors at most 2
@@ -62,11 +64,13 @@ pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
     [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
 
 /// A span's pin per frame (`pmg.footlock._pins`): the mean XZ over the span when it
-/// holds no given frame; else the given frames' XZ, held before the first and after the
-/// last and linear between two of them.
+/// holds no given frame and none is next to it (frame lo - 1 or hi); else those given
+/// frames' XZ, held before the first and after the last and linear between two of them.
 fn pins_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> Vec<[f64; 2]> {
     let xz = |t: usize| [p[t][0], p[t][2]];
-    let g: Vec<usize> = (lo..hi).filter(|&t| given[t]).collect();
+    let g: Vec<usize> = (lo.saturating_sub(1)..(hi + 1).min(p.len()))
+        .filter(|&t| given[t])
+        .collect();
     if g.is_empty() {
         let (sx, sz) = p[lo..hi]
             .iter()
@@ -597,6 +601,33 @@ mod tests {
             let l = pose_bone_lengths(p);
             for j in [4usize, 7, 10] {
                 assert!((l[j] - reference[j]).abs() < 1e-9, "{t} {j}");
+            }
+        }
+    }
+
+    #[test]
+    fn a_span_next_to_a_given_frame_is_pinned_where_the_keyframe_has_the_foot() {
+        let n = 30;
+        let lens = vec![bone_lengths(&REFERENCE_SKELETON); n];
+        let joints: Vec<Joints> = (0..n)
+            .map(|t| bent_pose([0.005 * t as f64, 0.95, 0.0]))
+            .collect();
+        let mut contact = vec![[0.0; 4]; n];
+        for c in contact.iter_mut().take(12).skip(6) {
+            c[1] = 1.0; // the left ball on frames 6..12, no keyframe among them
+        }
+        // a keyframe just before the span (5), then just after it (12): the ball stays
+        // where the keyframe has it, not at the span's mean
+        for k in [5usize, 12] {
+            let given: Vec<bool> = (0..n).map(|t| t == k).collect();
+            let out = lock_feet(&joints, &contact, &given, &lens);
+            assert_eq!(out[k], joints[k]);
+            for (t, p) in out.iter().enumerate().take(12).skip(6) {
+                let (a, b) = (p[10], joints[k][10]);
+                assert!(
+                    (a[0] - b[0]).abs() < 1e-9 && (a[2] - b[2]).abs() < 1e-9,
+                    "{k} {t}"
+                );
             }
         }
     }
