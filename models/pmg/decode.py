@@ -71,6 +71,9 @@ from frame to frame. The paper discards them at test time (section IV-A) and so 
   mismatch is mostly the user's character against the reference skeleton the model
   knows; a taller character keeps its feet on the floor only if the shift stays (scaled
   15% up, the lowest foot went from -16 cm with a 10-frame fade to -3 cm held);
+- the root's change of pace at each keyframe (each span scales the model's steps and
+  spreads its own mismatch, so the pace changed in one frame there) is spread over up to
+  half a second on either side (``ease_kinks``), the keyframe still met;
 - with no given frame, frame 0 is at the XZ origin with yaw 0 (the training clips'
   start);
 - the root-relative pose (ric) of generated frames is smoothed over time (``pmg.smooth``:
@@ -123,6 +126,9 @@ ROOT_HEIGHT = 7
 #: Frames over which a given pair's velocity fades out (0.5 s at 20 fps); pmg.floor's lift
 #: fades in over as many from each given frame.
 FADE = 10
+#: Frames on each side of a keyframe over which the root's change of pace there is spread
+#: (``ease_kinks``; 0.5 s at 20 fps).
+KINK_REACH = 10
 #: Frames over which a keyframe's pose mismatch fades out beyond the first and the last
 #: given frame (1 s at 20 fps); between two given frames it is spread over the whole span.
 POSE_FADE_OUT = 20
@@ -357,6 +363,34 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
+def ease_kinks(xz: np.ndarray, given: np.ndarray) -> np.ndarray:
+    """The root's XZ path [n, 2] of one run with its velocity change at each given frame a
+    that has generated frames on both sides spread over the R frames on either side, R =
+    KINK_REACH or fewer so as to stop short of the given frames next to a: with
+    ``dv = xz[a+1] - 2 xz[a] + xz[a-1]`` (from the path before any is spread), frames a - d
+    and a + d for d = 1..R move by ``-dv/2 d (1 - S((d - 1) / R))``, S the smoothstep.
+    The path still meets every keyframe, and the velocity at a is the mean of the two
+    sides'. Why: each span between two keyframes scales the model's steps and spreads its
+    own mismatch, so the root's pace changed in one frame at every keyframe
+    (docs/default-model.md, "The root's pace through a keyframe")."""
+    n = len(xz)
+    out = np.array(xz, dtype=np.float64, copy=True)
+    anchors = [int(a) for a in np.nonzero(given)[0]]
+    for i, a in enumerate(anchors):
+        if a == 0 or a == n - 1 or given[a - 1] or given[a + 1]:
+            continue
+        before = a - (anchors[i - 1] if i > 0 else -1)
+        after = (anchors[i + 1] if i + 1 < len(anchors) else n) - a
+        reach = min(before, after, KINK_REACH + 1) - 1
+        dv = xz[a + 1] - 2.0 * xz[a] + xz[a - 1]
+        for d in range(1, reach + 1):
+            u = (d - 1) / reach
+            c = -0.5 * dv * d * (1.0 - u * u * (3.0 - 2.0 * u))
+            out[a - d] += c
+            out[a + d] += c
+    return out
+
+
 def neighbour(given: np.ndarray, a: int) -> int | None:
     """A given frame a's nearest generated neighbour in one run's mask: a+1, else a-1,
     else None."""
@@ -422,7 +456,8 @@ def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:
 
 def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = None) -> np.ndarray:
     """Canonical joints [N, 22, 3] (float64) of raw features [N, 267]: every joint from
-    ric (dims 8:71) rotated by the decoded yaw plus the decoded root XZ, its height raised
+    ric (dims 8:71) rotated by the decoded yaw plus the decoded root XZ (its pace eased
+    through the keyframes, ``ease_kinks``), its height raised
     by the decoded height shift; joint 0 = the decoded root. Given frames are returned
     exactly as they were given (their own yaw, root and ric). Rows outside ``known``
     are 0."""
@@ -431,6 +466,8 @@ def decode_joints(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None =
     given = np.asarray(given, dtype=bool).reshape(n)
     known_m = np.ones(n, dtype=bool) if known is None else np.asarray(known, dtype=bool).reshape(n)
     phi, root, shift = decode_root(raw, given, known_m)
+    for lo, hi in runs(known_m):
+        root[lo:hi, 0::2] = ease_kinks(root[lo:hi, 0::2], given[lo:hi])
     # given frames: their own channels, exactly as the keyframe encoder made them
     phi = np.where(given, raw[:, 0], phi)
     root = np.where(given[:, None], raw[:, 1:4], root)

@@ -447,6 +447,31 @@ def test_pose_anchoring_runs_into_the_keyframes_and_fades():
     np.testing.assert_allclose(out[21] - out[20], 0.01 - _ease(0.1) * 0.05, atol=1e-12)
 
 
+def test_the_root_changes_pace_through_a_keyframe_over_half_a_second():
+    n = 50
+    t = np.arange(n, dtype=np.float64)
+    # 5 cm per frame along X up to the keyframe at 20, then 3 cm per frame, and sideways
+    x = np.where(t <= 20, 0.05 * t, 1.0 + 0.03 * (t - 20))
+    xz = np.stack([x, 0.01 * t], -1)
+    given = np.isin(np.arange(n), [5, 20, 45])
+    out = decode.ease_kinks(xz, given)
+    np.testing.assert_array_equal(out[given], xz[given])  # every keyframe met
+    # through the keyframe at the mean pace: no change of pace there any more
+    np.testing.assert_allclose(out[21] - out[20], [0.04, 0.01], atol=1e-12)
+    np.testing.assert_allclose(out[20] - out[19], [0.04, 0.01], atol=1e-12)
+    # spread over KINK_REACH frames each side (the keyframe at 5 is farther than that);
+    # the keyframe at 5 has the same pace on both sides and moves nothing
+    reach = decode.KINK_REACH
+    moved = np.nonzero(np.abs(out - xz).max(axis=1) > 1e-12)[0]
+    assert moved.min() == 20 - reach and moved.max() == 20 + reach
+    acc = np.abs(np.diff(out[:, 0], 2))
+    assert acc.max() < 0.3 * 0.02  # the 2 cm change of pace, spread: no frame takes a third of it
+    # a keyframe nearer than KINK_REACH frames bounds the reach on both sides
+    near = np.isin(np.arange(n), [16, 20, 45])
+    moved = np.nonzero(np.abs(decode.ease_kinks(xz, near) - xz).max(axis=1) > 1e-12)[0]
+    assert moved.min() == 17 and moved.max() == 23
+
+
 def test_a_span_leaving_a_consecutive_pair_keeps_its_velocity():
     u = np.linspace(0, 1, 11)
     for paired in [(False, False), (True, False), (False, True), (True, True)]:

@@ -31,6 +31,8 @@
 //!   given frames: linear between two, held beyond the first and the last (the mismatch
 //!   is mostly the user's character against the reference skeleton: a taller one keeps
 //!   its feet on the floor only if the shift stays);
+//! - the root's change of pace at each keyframe is spread over up to `KINK_REACH`
+//!   frames on either side ([`ease_kinks`]), the keyframe still met;
 //! - with no given frame, frame 0 is at the XZ origin with yaw 0;
 //! - the root-relative pose (ric) of generated frames is smoothed over time
 //!   ([`smooth`]: the channels jitter from frame to frame), then moved by each given
@@ -65,6 +67,9 @@ pub const ROOT_HEIGHT: usize = 7;
 const RIC: usize = 8;
 /// Frames over which a given pair's velocity fades out (0.5 s at 20 fps).
 pub const FADE: usize = 10;
+/// Frames on each side of a keyframe over which the root's change of pace there is
+/// spread ([`ease_kinks`]; 0.5 s at 20 fps).
+pub const KINK_REACH: usize = 10;
 /// Frames over which a keyframe's pose mismatch fades out beyond the first and the last
 /// given frame (1 s at 20 fps); between two given frames it is spread over the span.
 pub const POSE_FADE_OUT: usize = 20;
@@ -359,6 +364,37 @@ fn carry_velocity(raw: &[f32], given: &[bool], lo: usize, hi: usize, v: &mut [[f
     }
 }
 
+/// The root's XZ path of one run with its change of pace at each given frame a that
+/// has generated frames on both sides spread over the R frames on either side
+/// (`pmg.decode.ease_kinks`): R = [`KINK_REACH`] or fewer, short of the given frames next
+/// to a; with `dv = xz[a+1] - 2 xz[a] + xz[a-1]` (from the path before any is spread),
+/// frames a - d and a + d (d = 1..=R) move by `-dv/2 d (1 - smoothstep((d - 1) / R))`.
+/// The path still meets every keyframe; each span scales the model's steps and spreads
+/// its own mismatch, so the pace changed in one frame at every keyframe.
+pub fn ease_kinks(xz: &mut [[f64; 2]], given: &[bool]) {
+    let n = xz.len();
+    let path = xz.to_vec();
+    let anchors: Vec<usize> = (0..n).filter(|&t| given[t]).collect();
+    for (i, &a) in anchors.iter().enumerate() {
+        if a == 0 || a == n - 1 || given[a - 1] || given[a + 1] {
+            continue;
+        }
+        let before = if i > 0 { a - anchors[i - 1] } else { a + 1 };
+        let after = anchors.get(i + 1).map_or(n, |&b| b) - a;
+        let reach = before.min(after).min(KINK_REACH + 1) - 1;
+        let dv: [f64; 2] =
+            std::array::from_fn(|c| path[a + 1][c] - 2.0 * path[a][c] + path[a - 1][c]);
+        for d in 1..=reach {
+            let k = -0.5 * d as f64 * (1.0 - smoothstep((d - 1) as f64 / reach as f64));
+            for t in [a - d, a + d] {
+                for c in 0..2 {
+                    xz[t][c] += k * dv[c];
+                }
+            }
+        }
+    }
+}
+
 /// The decoded root of raw (de-normalized) canonical features `[n * 267]`. `given`:
 /// the given frames (their dims 0..4 are exact); `known`: the frames to decode (every
 /// given frame must be known).
@@ -497,7 +533,14 @@ pub fn decode_root(raw: &[f32], given: &[bool], known: &[bool]) -> Root {
 /// absolute height). Given frames come back exactly as they were given (their own yaw,
 /// root and ric); frames outside `known` are 0.
 pub fn decode_joints(raw: &[f32], given: &[bool], known: &[bool]) -> Vec<Joints> {
-    let r = decode_root(raw, given, known);
+    let mut r = decode_root(raw, given, known);
+    for (lo, hi) in runs(known) {
+        let mut xz: Vec<[f64; 2]> = r.root[lo..hi].iter().map(|p| [p[0], p[2]]).collect();
+        ease_kinks(&mut xz, &given[lo..hi]);
+        for (p, q) in r.root[lo..hi].iter_mut().zip(&xz) {
+            (p[0], p[2]) = (q[0], q[1]);
+        }
+    }
     let ric = anchored_ric(raw, given, known);
     (0..given.len())
         .map(|t| {
@@ -545,6 +588,48 @@ mod tests {
         assert!((wrap(-3.0 * PI / 2.0) - PI / 2.0).abs() < 1e-12);
         assert!((wrap(0.3) - 0.3).abs() < 1e-15);
         assert!((wrap(PI) + PI).abs() < 1e-12, "pi maps to -pi");
+    }
+
+    #[test]
+    fn the_root_changes_pace_through_a_keyframe_over_half_a_second() {
+        // 5 cm per frame along X up to the keyframe at 20, then 3 cm, and 1 cm sideways
+        let n = 50;
+        let path: Vec<[f64; 2]> = (0..n)
+            .map(|t| {
+                let t = t as f64;
+                let x = if t <= 20.0 {
+                    0.05 * t
+                } else {
+                    1.0 + 0.03 * (t - 20.0)
+                };
+                [x, 0.01 * t]
+            })
+            .collect();
+        let moved = |keys: [usize; 3]| {
+            let given: Vec<bool> = (0..n).map(|t| keys.contains(&t)).collect();
+            let mut xz = path.clone();
+            ease_kinks(&mut xz, &given);
+            for k in keys {
+                assert_eq!(xz[k], path[k], "a keyframe is met");
+            }
+            let m: Vec<usize> = (0..n)
+                .filter(|&t| (0..2).any(|c| (xz[t][c] - path[t][c]).abs() > 1e-12))
+                .collect();
+            (xz, m)
+        };
+        let (xz, m) = moved([5, 20, 45]);
+        // through the keyframe at the mean pace, spread over KINK_REACH frames each side
+        for (a, b) in [(20, 21), (19, 20)] {
+            assert!((xz[b][0] - xz[a][0] - 0.04).abs() < 1e-12);
+            assert!((xz[b][1] - xz[a][1] - 0.01).abs() < 1e-12);
+        }
+        assert_eq!((m[0], m[m.len() - 1]), (20 - KINK_REACH, 20 + KINK_REACH));
+        for t in 1..n - 1 {
+            assert!((xz[t + 1][0] - 2.0 * xz[t][0] + xz[t - 1][0]).abs() < 0.3 * 0.02);
+        }
+        // a keyframe nearer than KINK_REACH frames bounds the reach on both sides
+        let (_, m) = moved([16, 20, 45]);
+        assert_eq!((m[0], m[m.len() - 1]), (17, 23));
     }
 
     #[test]
