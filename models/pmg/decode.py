@@ -363,6 +363,11 @@ def decode_root(raw: np.ndarray, given: np.ndarray, known: np.ndarray | None = N
     return phi, root, np.where(known, shift, 0.0)
 
 
+def _smoothstep(u: np.ndarray) -> np.ndarray:
+    u = np.clip(u, 0.0, 1.0)
+    return u * u * (3.0 - 2.0 * u)
+
+
 def ease_kinks(xz: np.ndarray, given: np.ndarray) -> np.ndarray:
     """The root's XZ path [n, 2] of one run with its velocity change at each given frame a
     that has generated frames on both sides spread over the R frames on either side, R =
@@ -384,8 +389,7 @@ def ease_kinks(xz: np.ndarray, given: np.ndarray) -> np.ndarray:
         reach = min(before, after, KINK_REACH + 1) - 1
         dv = xz[a + 1] - 2.0 * xz[a] + xz[a - 1]
         for d in range(1, reach + 1):
-            u = (d - 1) / reach
-            c = -0.5 * dv * d * (1.0 - u * u * (3.0 - 2.0 * u))
+            c = -0.5 * dv * d * (1.0 - _smoothstep((d - 1) / reach))
             out[a - d] += c
             out[a + d] += c
     return out
@@ -400,11 +404,6 @@ def neighbour(given: np.ndarray, a: int) -> int | None:
     if a > 0 and not given[a - 1]:
         return a - 1
     return None
-
-
-def _smoothstep(u: np.ndarray) -> np.ndarray:
-    u = np.clip(u, 0.0, 1.0)
-    return u * u * (3.0 - 2.0 * u)
 
 
 def anchor_poses(ric: np.ndarray, given: np.ndarray) -> np.ndarray:

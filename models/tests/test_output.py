@@ -173,12 +173,18 @@ def test_two_bone_ik_keeps_the_lengths_and_reaches_the_target():
     assert np.linalg.norm(a - hip) == pytest.approx(0.82, rel=1e-5)
 
 
+def _sliding(n: int, per_frame: float) -> tuple[np.ndarray, np.ndarray]:
+    """(joints [n, 22, 3], bone lengths [n, 22]): the test pose, the whole body sliding
+    ``per_frame`` metres along X each frame (its legs straight: they reach no farther)."""
+    pose = _pose()
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += per_frame * np.arange(n)[:, None]
+    return joints, np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+
+
 def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
     n = 30
-    pose = _pose()
-    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
-    joints = np.repeat(pose[None], n, axis=0)
-    joints[:, :, 0] += 0.01 * np.arange(n)[:, None]  # the whole body slides 1 cm per frame
+    joints, lens = _sliding(n, 0.01)  # the whole body slides 1 cm per frame
     contact = np.zeros((n, 4))
     contact[4:14, 1] = 1.0  # left foot (ball) in contact for frames 4..13
     given = np.zeros(n, bool)
@@ -203,10 +209,7 @@ def test_foot_lock_pins_a_sliding_foot_and_never_moves_a_given_frame():
 
 def test_a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned():
     n = 30
-    pose = _pose()
-    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
-    joints = np.repeat(pose[None], n, axis=0)
-    joints[:, :, 0] += 0.005 * np.arange(n)[:, None]  # the whole body slides 5 mm per frame
+    joints, lens = _sliding(n, 0.005)  # the whole body slides 5 mm per frame
     given = np.zeros(n, bool)
     given[[4, 24]] = True
     contact = np.zeros((n, 4))
@@ -219,8 +222,7 @@ def test_a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned()
     np.testing.assert_allclose(out[4:25], joints[4:25], atol=1e-9)
     # the heel alone on the floor (the ball's channel off) is pinned at its mean XZ (the
     # body sliding 1 mm per frame: the synthetic leg is straight, and reaches no farther)
-    joints = np.repeat(pose[None], n, axis=0)
-    joints[:, :, 0] += 0.001 * np.arange(n)[:, None]
+    joints, _ = _sliding(n, 0.001)
     contact[:, 1] = 0.0
     out = footlock.lock_feet(joints, contact, given, lens)
     mean = joints[8:20, 7][:, [0, 2]].mean(axis=0)
@@ -230,10 +232,7 @@ def test_a_heel_in_contact_beside_a_pinned_ball_follows_it_and_alone_is_pinned()
 
 def test_a_span_next_to_a_given_frame_is_pinned_where_the_keyframe_has_the_foot():
     n = 30
-    pose = _pose()
-    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
-    joints = np.repeat(pose[None], n, axis=0)
-    joints[:, :, 0] += 0.001 * np.arange(n)[:, None]  # sliding 1 mm per frame (a straight leg)
+    joints, lens = _sliding(n, 0.001)  # sliding 1 mm per frame (a straight leg)
     given = np.zeros(n, bool)
     given[5] = True
     contact = np.zeros((n, 4))
