@@ -18,7 +18,7 @@ events' decoding, which no figure reads, is skipped on replay.
 
 ``compare`` replays every store twice, as checked out and with the variant (each run in
 a process of its own, so that a variant's patches end with it), and prints one table:
-per data folder, placement and guidance, the stores' mean joint error at each count of given
+per data folder, placement, guidance and K values, the stores' mean joint error at each count of given
 frames (every K, and lerp) and the root acceleration, all-joint acceleration and
 planted-foot slide over all counts, checked-out code -> variant. Both columns are
 measured in the same command on the same samples.
@@ -166,13 +166,15 @@ def _replayed(store: str, variant: str | None, argv: list[str]) -> dict:
 
 
 def _group(ev: dict) -> str:
-    """A row group of the table: stores of one data folder, placement and guidance."""
+    """A row group of the table: stores of one data folder, placement, guidance and set of
+    K values (stores recorded with other ``--stages`` have other columns)."""
     st = ev["settings"]
-    return f"{Path(ev['data']['root']).name} {st['placement']}, guidance {st['guidance']:g}"
+    ks = ",".join(c[len("pmg_k"):] for c in ev["mpjpe_m"]["given_1"] if c.startswith("pmg_k"))
+    return f"{Path(ev['data']['root']).name} {st['placement']}, guidance {st['guidance']:g}, K {ks}"
 
 
 def comparison(pairs: list[tuple[dict, dict]]) -> dict:
-    """Per group (data folder, placement and guidance): the stores' mean figures, checked-out
+    """Per group (data folder, placement, guidance and K values): the stores' mean figures, checked-out
     code ("base") and variant, from their (base, variant) evaluation dicts."""
     groups: dict = {}
     for base, var in pairs:
@@ -196,7 +198,7 @@ def comparison(pairs: list[tuple[dict, dict]]) -> dict:
 def render_comparison(res: dict, variant: str) -> str:
     counts = list(next(iter(res.values()))["error_cm"])  # given_1, given_2, ...
     lines = [f"checked-out output stages -> {variant}; joint error in cm at non-given frames", "",
-             "| data, placement, guidance | stores | column | " + " | ".join(
+             "| data, placement, guidance, K | stores | column | " + " | ".join(
                  g.replace("given_", "") + " given" for g in counts) +
              " | root acc. (m/s^2) | all-joint acc. (m/s^2) | slide (m/s) |",
              "|---|---|---|" + "---|" * (len(counts) + len(_MOTION))]

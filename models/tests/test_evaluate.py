@@ -407,22 +407,22 @@ def test_replay_eval_gives_the_recorded_figures_and_measures_a_variant(synth, tm
 def test_replay_eval_replays_the_recorded_arguments_and_compares_a_variant(synth, tmp_path, capsys):
     """A store keeps its pmg-eval arguments: replay without arguments reproduces the
     record's figures (and does not overwrite its --json); compare replays each store as
-    checked out and with a variant, in the same command, grouped by data and placement."""
+    checked out and with a variant, in the same command, grouped by data, placement and K."""
     R = load_script("replay_eval")
     args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
             "40", "--steps", "3", "--threads", "1", "--travel-seeds", "1", "--travel-frames", "40",
             "--travel-prompts", "1", "--no-figure", "--quiet", "--stages", "3"]
     rec_json = tmp_path / "rec.json"
     stores = []
-    for placement in ("random", "ends"):
-        store = tmp_path / f"{placement}.pkl"
-        R.main(["record", str(store), "--", *args, "--placement", placement, "--json", str(rec_json)])
+    for placement, k in (("random", "1"), ("random", "3"), ("ends", "3")):
+        store = tmp_path / f"{placement}{k}.pkl"
+        R.main(["record", str(store), "--", *args[:-1], k, "--placement", placement, "--json", str(rec_json)])
         stores.append(str(store))
     rec = json.loads(rec_json.read_text())  # the 'ends' record
     assert R.replay_args(["--json", "a.json", "--seed", "1", "--results=r.md", "--write-manifest", "--figure", "f.png"]) \
         == ["--seed", "1"]
     before = rec_json.stat().st_mtime_ns
-    assert R.main(["replay", stores[1]]) == 0
+    assert R.main(["replay", stores[2]]) == 0
     assert rec_json.stat().st_mtime_ns == before  # the recorded --json is left out
     variant = tmp_path / "nolock.py"
     variant.write_text("import pmg.footlock as L\nL.lock_feet = lambda p, contact, given, lengths: p\n")
@@ -432,8 +432,11 @@ def test_replay_eval_replays_the_recorded_arguments_and_compares_a_variant(synth
     table = capsys.readouterr().out
     res = json.loads(out.read_text())
     g = json.loads((TINY / "manifest.json").read_text())["defaults"]["guidance"]
-    assert set(res) == {f"{synth.name} random, guidance {g:g}", f"{synth.name} ends, guidance {g:g}"}
-    ends = res[f"{synth.name} ends, guidance {g:g}"]
+    # stores of other K values are other groups (their columns differ)
+    assert set(res) == {f"{synth.name} random, guidance {g:g}, K 1", f"{synth.name} random, guidance {g:g}, K 3",
+                        f"{synth.name} ends, guidance {g:g}, K 3"}
+    assert list(res[f"{synth.name} random, guidance {g:g}, K 1"]["error_cm"]["given_1"]) == ["pmg_k1", "lerp"]
+    ends = res[f"{synth.name} ends, guidance {g:g}, K 3"]
     assert ends["stores"] == 1
     for gk, e in ends["error_cm"].items():  # the checked-out replay is the record
         assert e["pmg_k3"]["base"] == round(100 * rec["mpjpe_m"][gk]["pmg_k3"], 2)
@@ -441,7 +444,7 @@ def test_replay_eval_replays_the_recorded_arguments_and_compares_a_variant(synth
     slide = ends["all_given"]["slide_speed_mps"]["pmg_k3"]
     assert slide["base"] == round(rec["quality"]["all_given"]["pmg_k3"]["slide_speed_mps"], 3)
     assert slide["variant"] != slide["base"]  # the variant ran, in its own process
-    assert f"| {synth.name} ends, guidance {g:g} | 1 | pmg_k3 |" in table
+    assert f"| {synth.name} ends, guidance {g:g}, K 3 | 1 | pmg_k3 |" in table
     with pytest.raises(SystemExit):
         R.main(["compare", *stores])  # no variant
     old = tmp_path / "old.pkl"
