@@ -165,11 +165,16 @@ def _replayed(store: str, variant: str | None, argv: list[str]) -> dict:
         return json.loads(out.read_text(encoding="utf-8"))
 
 
+def _k_columns(ev: dict) -> list[str]:
+    """The model's columns of an evaluation dict: pmg_k1, pmg_k3, ... (one per K run)."""
+    return [c for c in ev["mpjpe_m"]["given_1"] if c.startswith("pmg_k")]
+
+
 def _group(ev: dict) -> str:
     """A row group of the table: stores of one data folder, placement, guidance and set of
     K values (stores recorded with other ``--stages`` have other columns)."""
     st = ev["settings"]
-    ks = ",".join(c[len("pmg_k"):] for c in ev["mpjpe_m"]["given_1"] if c.startswith("pmg_k"))
+    ks = ",".join(c[len("pmg_k"):] for c in _k_columns(ev))
     return f"{Path(ev['data']['root']).name} {st['placement']}, guidance {st['guidance']:g}, K {ks}"
 
 
@@ -181,7 +186,7 @@ def comparison(pairs: list[tuple[dict, dict]]) -> dict:
         groups.setdefault(_group(base), []).append((base, var))
     out = {}
     for name, runs in groups.items():
-        cols = [c for c in runs[0][0]["mpjpe_m"]["given_1"] if c.startswith("pmg_k")]
+        cols = _k_columns(runs[0][0])
         row = {"stores": len(runs), "error_cm": {}, "all_given": {}}
         for gk in runs[0][0]["mpjpe_m"]:
             row["error_cm"][gk] = {

@@ -411,12 +411,12 @@ def test_replay_eval_replays_the_recorded_arguments_and_compares_a_variant(synth
     R = load_script("replay_eval")
     args = ["--bundle", str(TINY), "--data", str(synth), "--clips", "2", "--control-seeds", "1", "--control-frames",
             "40", "--steps", "3", "--threads", "1", "--travel-seeds", "1", "--travel-frames", "40",
-            "--travel-prompts", "1", "--no-figure", "--quiet", "--stages", "3"]
+            "--travel-prompts", "1", "--no-figure", "--quiet"]
     rec_json = tmp_path / "rec.json"
     stores = []
     for placement, k in (("random", "1"), ("random", "3"), ("ends", "3")):
         store = tmp_path / f"{placement}{k}.pkl"
-        R.main(["record", str(store), "--", *args[:-1], k, "--placement", placement, "--json", str(rec_json)])
+        R.main(["record", str(store), "--", *args, "--stages", k, "--placement", placement, "--json", str(rec_json)])
         stores.append(str(store))
     rec = json.loads(rec_json.read_text())  # the 'ends' record
     assert R.replay_args(["--json", "a.json", "--seed", "1", "--results=r.md", "--write-manifest", "--figure", "f.png"]) \
