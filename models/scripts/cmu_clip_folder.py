@@ -10,11 +10,17 @@ repository. Put them in one folder, as CMU ships them or as the cgspeed BVH conv
 names them:
 
 - ``NN.asf`` with ``NN_MM.amc`` (subject NN's skeleton, its takes; 120 fps);
-- ``NN_MM.bvh`` (the cgspeed conversion: Hips, LeftHip, LeftKnee, ..., CMU length units).
+- ``NN_MM.bvh``: the cgspeed conversion (Hips, LeftHip, LeftKnee, ..., CMU length units),
+  or a conversion to Reallusion's CC_Base rig (CC_Base_Hip, ..., centimetres; read with the
+  bundled joint map ``cc_base``). A first frame in T-pose, which some conversions put
+  before the take, is dropped.
 
 The figures in docs/default-model.md used subjects 01 to 03 as ASF/AMC (from the public
 GitHub copy cyun9601/CMU-MOCAP-Data, data/CMU/asfamc/subjects/) and takes 131_01 to
 131_03 as BVH (yuki-koyama/bvh11, resources/): 33 windows of the 18 takes in CAPTIONS.
+A second folder held subjects 05 to 07 (ballet, basketball dribbles, walks) as CC_Base BVH
+(DragonForgedTheArtist/IClone-CMU-Mocap, All_BVH/subjects/00N/00N_MM.bvh, saved as
+0N_MM.bvh; 06_13 is not in that copy).
 
 Each take is resampled to 20 fps, its floor set at its lowest foot joint, and cut into
 windows of 120 frames (a take of 49 to 120 frames is one window of its own length); at
@@ -59,6 +65,52 @@ CAPTIONS = {
     "03_02": "a person walks over uneven ground",
     "03_03": "a person walks over uneven ground",
     "03_04": "a person walks over uneven ground",
+    "05_01": "a person walks forward",
+    "05_02": "a person dances with expressive arms and spins in a pirouette",
+    "05_03": "a person dances an arabesque to the side, turns and folds the arms",
+    "05_04": "a person dances an arabesque to the side, folds the arms and bends back",
+    "05_05": "a person dances, raises a leg above the hip and leaps while turning",
+    "05_06": "a person dances, starting like a cartwheel, spins and leaps",
+    "05_07": "a person dances small leaps, an arabesque, a pirouette and a turn",
+    "05_08": "a person dances, circles a leg in the air, leaps and turns",
+    "05_09": "a person dances gliding steps forward and back and an arabesque",
+    "05_10": "a person dances gliding steps forward and back and an arabesque",
+    "05_11": "a person dances steps to the side and a pirouette",
+    "05_12": "a person dances with the arms held high, points a foot and turns the upper body",
+    "05_13": "a person dances small leaps and a pirouette",
+    "05_14": "a person dances, lifts a foot to the knee and does an arabesque",
+    "05_15": "a person dances, lifts a foot to the knee and does an arabesque",
+    "05_16": "a person dances a cutting step and leaps while turning",
+    "05_17": "a person dances a cutting step and a big turning leap",
+    "05_18": "a person dances an arabesque, leaps while turning and bends back",
+    "05_19": "a person dances an arabesque, leaps while turning and bends back",
+    "05_20": "a person dances an arabesque, leaps while turning and bends back",
+    "06_01": "a person walks forward",
+    "06_02": "a person dribbles a basketball while moving forward",
+    "06_03": "a person dribbles a basketball while moving forward",
+    "06_04": "a person dribbles a basketball while moving forward",
+    "06_05": "a person dribbles a basketball while moving forward",
+    "06_06": "a person dribbles a basketball while moving backward",
+    "06_07": "a person dribbles a basketball while moving backward",
+    "06_08": "a person dribbles a basketball while moving sideways",
+    "06_09": "a person dribbles a basketball while moving sideways",
+    "06_10": "a person dribbles a basketball forward and turns left",
+    "06_11": "a person dribbles a basketball forward and turns right",
+    "06_12": "a person dribbles a basketball forward, turns right and crosses over",
+    "06_14": "a person dribbles a basketball, crosses over and shoots",
+    "06_15": "a person dribbles a basketball and shoots",
+    "07_01": "a person walks forward",
+    "07_02": "a person walks forward",
+    "07_03": "a person walks forward",
+    "07_04": "a person walks forward slowly",
+    "07_05": "a person walks forward slowly",
+    "07_06": "a person walks forward",
+    "07_07": "a person walks forward",
+    "07_08": "a person walks forward",
+    "07_09": "a person walks forward",
+    "07_10": "a person walks forward",
+    "07_11": "a person walks forward",
+    "07_12": "a person walks forward briskly",
     "131_01": "a person starts walking and then stops",
     "131_02": "a person starts walking and then stops",
     "131_03": "a person starts hopping and then stops",
@@ -198,11 +250,33 @@ def amc_joints(tip: dict[str, np.ndarray]) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
+def t_pose(j: np.ndarray) -> bool:
+    """Whether joints [22, 3] (+Y up) stand in a T-pose: both wrists within 5 cm of their
+    shoulders' height and more than 40 cm out to the side of them."""
+    w, s = j[[20, 21]], j[[16, 17]]
+    return bool(np.all(np.abs(w[:, 1] - s[:, 1]) < 0.05)
+                and np.all(np.linalg.norm((w - s)[:, [0, 2]], axis=1) > 0.4))
+
+
+def bvh_joints(path: Path) -> np.ndarray:
+    """[T, 22, 3] of a BVH take at its own rate: the cgspeed or the CC_Base skeleton, by
+    its joint names; a leading T-pose frame dropped."""
+    b = bvhmod.load_bvh(path)
+    if "CC_Base_Hip" in b.joint_names:
+        jmap = bvhmod.load_joint_map("cc_base")
+    else:
+        jmap = bvhmod.joint_map_from_dict(BVH_MAP)
+    j = jmap.apply(b)
+    if len(j) > 1 and t_pose(j[0]) and not t_pose(j[1]):
+        j = j[1:]
+    return bvhmod.resample(j, b.fps, FPS)
+
+
 def take_joints(src: Path, take: str) -> np.ndarray:
     """[T, 22, 3] at 20 fps, floor at the lowest foot joint."""
     bvh = src / f"{take}.bvh"
     if bvh.is_file():
-        j = bvhmod.bvh_to_joints(bvh, bvhmod.joint_map_from_dict(BVH_MAP), FPS)
+        j = bvh_joints(bvh)
     else:
         j = bvhmod.resample(amc_joints(amc_tips(src / f"{take.split('_')[0]}.asf", src / f"{take}.amc")), 120.0, FPS)
     return j - np.array([0.0, j[:, [7, 8, 10, 11], 1].min(), 0.0])

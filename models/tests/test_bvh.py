@@ -257,6 +257,74 @@ def test_bundled_map_names_match_motion():
     assert len(jm.sources) == 22
 
 
+# A standing Character Creator body (CC_Base rig, cm, +Y up, facing +Z, left on +X): the
+# joints the cc_base map reads, as (parent, position relative to the hip joints' height).
+CC_STANDING = {
+    "Hip": (None, (0.0, 2.3, 0.0)), "Pelvis": ("Hip", (0.0, 2.3, 0.0)),
+    "L_Thigh": ("Pelvis", (9.7, 0.0, 0.0)), "L_Calf": ("L_Thigh", (9.5, -47.7, 0.5)),
+    "L_Foot": ("L_Calf", (9.3, -97.5, 0.0)), "L_ToeBase": ("L_Foot", (9.3, -103.0, 12.5)),
+    "R_Thigh": ("Pelvis", (-9.7, 0.0, 0.0)), "R_Calf": ("R_Thigh", (-9.5, -47.7, 0.5)),
+    "R_Foot": ("R_Calf", (-9.3, -97.5, 0.0)), "R_ToeBase": ("R_Foot", (-9.3, -103.0, 12.5)),
+    "Waist": ("Hip", (0.0, 9.7, 1.4)), "Spine01": ("Waist", (0.0, 13.2, 3.0)),
+    "Spine02": ("Spine01", (0.0, 27.9, 1.2)), "NeckTwist01": ("Spine02", (0.0, 55.1, 1.0)),
+    "Head": ("NeckTwist01", (0.0, 61.9, 2.0)),
+    "L_Clavicle": ("Spine02", (5.6, 48.3, 1.0)), "L_Upperarm": ("L_Clavicle", (18.6, 48.3, 0.0)),
+    "L_Forearm": ("L_Upperarm", (19.5, 23.1, 0.0)), "L_Hand": ("L_Forearm", (20.2, -2.6, 0.0)),
+    "R_Clavicle": ("Spine02", (-5.6, 48.3, 1.0)), "R_Upperarm": ("R_Clavicle", (-18.6, 48.3, 0.0)),
+    "R_Forearm": ("R_Upperarm", (-19.5, 23.1, 0.0)), "R_Hand": ("R_Forearm", (-20.2, -2.6, 0.0)),
+}
+
+
+def _cc_bvh() -> str:
+    """CC_STANDING as a BVH of two frames (the second 10 cm further along +Z), no rotation."""
+    kids: dict = {}
+    for name, (parent, _) in CC_STANDING.items():
+        kids.setdefault(parent, []).append(name)
+
+    def node(name: str, depth: int) -> list[str]:
+        parent, pos = CC_STANDING[name]
+        base = CC_STANDING[parent][1] if parent else (0.0, -100.0, 0.0)
+        off = " ".join(f"{a - b:.2f}" for a, b in zip(pos, base))
+        pad = "  " * depth
+        head = f"{pad}ROOT CC_Base_{name}" if parent is None else f"{pad}JOINT CC_Base_{name}"
+        chans = "6 Xposition Yposition Zposition Zrotation Xrotation Yrotation" if parent is None \
+            else "3 Zrotation Xrotation Yrotation"
+        lines = [head, pad + "{", f"{pad}  OFFSET {off}", f"{pad}  CHANNELS {chans}"]
+        for k in kids.get(name, []):
+            lines += node(k, depth + 1)
+        if name not in kids:
+            lines += [f"{pad}  End Site", pad + "  {", f"{pad}    OFFSET 0 1 0", pad + "  }"]
+        return lines + [pad + "}"]
+
+    rest = " ".join(["0"] * 3 * (len(CC_STANDING) - 1))
+    hip = CC_STANDING["Hip"][1]
+    frames = [f"{hip[0]} {hip[1] + 100.0} {hip[2] + dz} 0 0 0 {rest}" for dz in (0.0, 10.0)]
+    return "\n".join(["HIERARCHY", *node("Hip", 0), "MOTION", "Frames: 2", "Frame Time: 0.0166667",
+                      *frames]) + "\n"
+
+
+def test_cc_base_map_puts_the_spine_where_humanml3d_has_it():
+    b = bvh.parse_bvh(_cc_bvh(), path="cc.bvh")
+    j = bvh.bvh_to_joints(b, "cc_base", fps=None)
+    assert j.shape == (2, 22, 3)
+    names = bvh.HML_JOINT_NAMES
+    y = {n: j[0, k, 1] for k, n in enumerate(names)}
+    hips = 0.5 * (y["left_hip"] + y["right_hip"])
+    # metres: the hip joints 1.00 m above the file's y = 0 (the body stands on y = -3 cm)
+    assert y["left_hip"] == pytest.approx(1.0, abs=1e-6)
+    chain = ["left_ankle", "left_knee", "left_hip", "pelvis", "spine1", "spine2", "spine3", "neck", "head"]
+    assert all(y[a] < y[b] for a, b in zip(chain[:-1], chain[1:]))
+    # pelvis and spine at HumanML3D's shares of the hips-to-neck height
+    for n, share in (("pelvis", 0.117), ("spine1", 0.30), ("spine2", 0.565), ("spine3", 0.655)):
+        assert (y[n] - hips) / (y["neck"] - hips) == pytest.approx(share, abs=0.01), n
+    # handedness: left on +X facing +Z (the toes ahead of the ankles)
+    x = {n: j[0, k, 0] for k, n in enumerate(names)}
+    assert x["left_hip"] > 0 > x["right_hip"] and x["left_wrist"] > 0 > x["right_wrist"]
+    assert j[0, names.index("left_foot"), 2] > j[0, names.index("left_ankle"), 2] + 0.1
+    # the root's position channels move every joint
+    assert np.allclose(j[1] - j[0], [0.0, 0.0, 0.1], atol=1e-9)
+
+
 @pytest.mark.skipif(not WALK.exists(), reason="Bandai Namco data not present")
 def test_bandai_clip_plausible_skeleton():
     b = bvh.load_bvh(WALK)
