@@ -9,6 +9,7 @@ import pytest
 
 from pmg import bvh
 from pmg.bvh import BvhError
+from script_support import load_script
 from shared_folder import SHARED
 
 BANDAI = SHARED / "data" / "bandai-namco-motion" / "dataset"
@@ -275,8 +276,10 @@ CC_STANDING = {
 }
 
 
-def _cc_bvh() -> str:
-    """CC_STANDING as a BVH of two frames (the second 10 cm further along +Z), no rotation."""
+def _cc_bvh(frames: int = 2, t_pose_first: bool = False) -> str:
+    """CC_STANDING as a BVH at 60 fps, each frame 10 cm further along +Z than the one
+    before, no rotation; with ``t_pose_first`` the first frame has the upper arms turned
+    90 degrees out to the sides (a T-pose)."""
     kids: dict = {}
     for name, (parent, _) in CC_STANDING.items():
         kids.setdefault(parent, []).append(name)
@@ -296,11 +299,17 @@ def _cc_bvh() -> str:
             lines += [f"{pad}  End Site", pad + "  {", f"{pad}    OFFSET 0 1 0", pad + "  }"]
         return lines + [pad + "}"]
 
-    rest = " ".join(["0"] * 3 * (len(CC_STANDING) - 1))
+    order = [line.split()[1][len("CC_Base_"):] for line in node("Hip", 0) if line.split()[0] in ("ROOT", "JOINT")]
     hip = CC_STANDING["Hip"][1]
-    frames = [f"{hip[0]} {hip[1] + 100.0} {hip[2] + dz} 0 0 0 {rest}" for dz in (0.0, 10.0)]
-    return "\n".join(["HIERARCHY", *node("Hip", 0), "MOTION", "Frames: 2", "Frame Time: 0.0166667",
-                      *frames]) + "\n"
+    rows = []
+    for f in range(frames):
+        rot = {n: [0.0, 0.0, 0.0] for n in order[1:]}  # Z X Y
+        if t_pose_first and f == 0:
+            rot["L_Upperarm"][0], rot["R_Upperarm"][0] = 90.0, -90.0
+        rows.append(" ".join([f"{hip[0]} {hip[1] + 100.0} {hip[2] + 10.0 * f} 0 0 0"]
+                             + [f"{z} {x} {y}" for n in order[1:] for z, x, y in [rot[n]]]))
+    return "\n".join(["HIERARCHY", *node("Hip", 0), "MOTION", f"Frames: {frames}", "Frame Time: 0.0166667",
+                      *rows]) + "\n"
 
 
 def test_cc_base_map_puts_the_spine_where_humanml3d_has_it():
@@ -323,6 +332,27 @@ def test_cc_base_map_puts_the_spine_where_humanml3d_has_it():
     assert j[0, names.index("left_foot"), 2] > j[0, names.index("left_ankle"), 2] + 0.1
     # the root's position channels move every joint
     assert np.allclose(j[1] - j[0], [0.0, 0.0, 0.1], atol=1e-9)
+
+
+def test_cmu_clip_folder_reads_a_cc_base_take_and_drops_its_leading_t_pose(tmp_path):
+    """scripts/cmu_clip_folder.py: a BVH take with CC_Base joints is read with the cc_base
+    map, and a first frame in T-pose (which some conversions put before the take) is
+    dropped; a take without one keeps every frame."""
+    F = load_script("cmu_clip_folder")
+    with_t = tmp_path / "05_01.bvh"
+    with_t.write_text(_cc_bvh(frames=7, t_pose_first=True))
+    plain = tmp_path / "05_02.bvh"
+    plain.write_text(_cc_bvh(frames=7))
+    mapped = bvh.bvh_to_joints(bvh.load_bvh(with_t), "cc_base", fps=None)
+    assert F.t_pose(mapped[0]) and not F.t_pose(mapped[1])
+    kept = F.bvh_joints(plain)
+    dropped = F.bvh_joints(with_t)
+    assert len(kept) == bvh.resample_length(7, 60.0, F.FPS) == 3
+    assert len(dropped) == bvh.resample_length(6, 60.0, F.FPS) == 2
+    # the dropped take starts at the second frame, its wrists hanging down
+    assert np.allclose(dropped[0], mapped[1], atol=1e-9)
+    assert np.all(dropped[:, [20, 21], 1] < dropped[:, [16, 17], 1] - 0.3)
+    assert np.allclose(kept[0], mapped[1] - [0.0, 0.0, 0.1], atol=1e-9)
 
 
 @pytest.mark.skipif(not WALK.exists(), reason="Bandai Namco data not present")
