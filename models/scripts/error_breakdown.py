@@ -187,6 +187,28 @@ class _Tracked:
         return self._clip.joints
 
 
+def collect(eval_args: list[str], seeds: int | None = None, replay: str | None = None,
+            variant: str | None = None) -> list[dict]:
+    """Every placement pmg-eval scores with keyframes ({"given", "column", "frames",
+    "motion", "real"}), over the runs of ``--seed 0..seeds-1`` (or the one run of
+    ``eval_args``); ``replay`` answers the network's calls from a store ({seed} in the
+    path: the run's seed), after ``variant`` has run."""
+    runs = [None] if seeds is None else list(range(seeds))
+    placements: list = []
+    patched, real = _capture(placements)
+    evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = patched
+    try:
+        if variant:
+            runpy.run_path(variant)
+        for seed in runs:
+            store = replay.replace("{seed}", str(seed)) if replay else None
+            with replay_eval.replaying(store) if store else contextlib.nullcontext():
+                evaluate.main(eval_args + ([] if seed is None else ["--seed", str(seed)]))
+    finally:
+        evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = real
+    return placements
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     if "--" not in argv:
@@ -210,20 +232,7 @@ def main(argv: list[str] | None = None) -> int:
     eval_args = argv[cut + 1:]
     if a.seeds is not None and (a.seeds < 1 or "--seed" in eval_args):
         raise SystemExit("error_breakdown: --seeds must be >= 1 and sets pmg-eval's --seed itself")
-    runs = [None] if a.seeds is None else list(range(a.seeds))
-    placements: list = []
-    patched, real = _capture(placements)
-    evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = patched
-    try:
-        if a.variant:
-            runpy.run_path(a.variant)
-        for seed in runs:
-            store = a.replay.replace("{seed}", str(seed)) if a.replay else None
-            with replay_eval.replaying(store) if store else contextlib.nullcontext():
-                evaluate.main(eval_args + ([] if seed is None else ["--seed", str(seed)]))
-    finally:
-        evaluate.given_frames, evaluate.EvalModel.generate, evaluate.load_clips = real
-    res = breakdown(placements, bins, a.lerp_below)
+    res = breakdown(collect(eval_args, a.seeds, a.replay, a.variant), bins, a.lerp_below)
     print(render(res))
     if a.json:
         Path(a.json).write_text(json.dumps(res, indent=1))

@@ -572,6 +572,35 @@ def test_error_breakdown_splits_the_error_by_region_part_and_lerp_bin():
     assert B.breakdown(placement, lerp_below=only["lerp"] - 0.01) == {}  # lerp's error is not below it
 
 
+def test_foot_lift_times_the_lift_of_a_foot_planted_at_a_given_frame(tmp_path, capsys):
+    """scripts/foot_lift.py: at given frame 10 the left ball is down in both motions; the
+    take lifts it 6 frames later, the model 2 frames later (earlier by more than 3). The
+    right ball is down there too but never rises before the next given frame in the
+    model: left out. At given frame 20 neither ball is down: nothing to time."""
+    F = load_script("foot_lift")
+    n = 30
+    real = np.repeat(_pose()[None], n, axis=0)
+    real[..., 1] += 0.5  # every joint well above the floor ...
+    real[:, [10, 11], 1] = 0.02  # ... but the balls
+    model = real.copy()
+    real[16:, 10, 1] = 0.12
+    model[12:, 10, 1] = 0.12
+    real[14:, 11, 1] = 0.12  # the model keeps the right ball down until frame 20
+    model[21:, 11, 1] = 0.12
+    real[20:, [10, 11], 1] = 0.12
+    placement = {"given": 2, "column": "pmg_k3", "frames": [10, 20], "motion": model, "real": real}
+    assert F.lift_frames(real, 10, 20, 10, 0.05) == 6 and F.lift_frames(model, 10, 20, 11, 0.05) is None
+    res = F.timing([placement])
+    assert res == {"given_2": {"pmg_k3": {"feet": 1, "real_median": 6.0, "real_mean": 6.0, "model_median": 2.0,
+                                          "model_mean": 2.0, "later": 0.0, "earlier": 1.0}}}
+    assert F.timing([placement], slack=4)["given_2"]["pmg_k3"]["earlier"] == 0.0  # 4 frames is within the slack
+    assert "| 2 | pmg_k3 | 1 | 6 | 6.0 | 2 | 2.0 | 0.0 | 1.0 |" in F.render(res, 3)
+    with pytest.raises(SystemExit, match="after --"):
+        F.main(["--seeds", "2"])
+    with pytest.raises(SystemExit, match="--height must be positive"):
+        F.main(["--height", "0", "--"])
+
+
 def test_error_breakdown_on_a_pmg_eval_run_of_the_tiny_bundle(synth, tmp_path, capsys):
     """End to end: every count of given frames, every K and lerp, the regions' frames
     summing to pmg-eval's own count of frames that were not given; a replay of stored
