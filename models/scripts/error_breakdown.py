@@ -209,29 +209,40 @@ def collect(eval_args: list[str], seeds: int | None = None, replay: str | None =
     return placements
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+def runs_parser(prog: str, description: str, argv: list[str]) -> tuple[argparse.ArgumentParser, list[str], list[str]]:
+    """(a parser with --seeds and --replay, the script's own arguments, pmg-eval's) for a
+    script that runs pmg-eval as ``collect`` does: pmg-eval's arguments follow ``--``."""
     if "--" not in argv:
-        raise SystemExit("error_breakdown: pmg-eval's arguments go after --")
+        raise SystemExit(f"{prog}: pmg-eval's arguments go after --")
     cut = argv.index("--")
-    p = argparse.ArgumentParser(prog="error_breakdown.py", description=__doc__.split("\n\n")[0])
+    p = argparse.ArgumentParser(prog=f"{prog}.py", description=description)
     p.add_argument("--seeds", type=int, help="pool pmg-eval runs with --seed 0..N-1")
     p.add_argument("--replay", help="a store of replay_eval.py record: answer the network's calls from it "
                                     "({seed} in the path: the run's seed)")
+    return p, argv[:cut], argv[cut + 1:]
+
+
+def check_seeds(prog: str, seeds: int | None, eval_args: list[str]) -> None:
+    """--seeds, if given, is at least 1, and pmg-eval's own --seed is then not given."""
+    if seeds is not None and (seeds < 1 or "--seed" in eval_args):
+        raise SystemExit(f"{prog}: --seeds must be >= 1 and sets pmg-eval's --seed itself")
+
+
+def main(argv: list[str] | None = None) -> int:
+    p, own, eval_args = runs_parser("error_breakdown", __doc__.split("\n\n")[0],
+                                    list(sys.argv[1:] if argv is None else argv))
     p.add_argument("--variant", help="with --replay: a Python file run first (patches the output stages)")
     p.add_argument("--bins", default="20,35,50", help="edges (cm) of lerp's placement error (default 20,35,50)")
     p.add_argument("--lerp-below", type=float, help="only the placements where lerp's error is below this (cm)")
     p.add_argument("--json", help="write the breakdown here too")
-    a = p.parse_args(argv[:cut])
+    a = p.parse_args(own)
     if a.variant and not a.replay:
         raise SystemExit("error_breakdown: --variant needs --replay")
     try:
         bins = tuple(float(b) for b in a.bins.split(","))
     except ValueError:
         raise SystemExit(f"error_breakdown: --bins must be comma-separated numbers, got {a.bins!r}") from None
-    eval_args = argv[cut + 1:]
-    if a.seeds is not None and (a.seeds < 1 or "--seed" in eval_args):
-        raise SystemExit("error_breakdown: --seeds must be >= 1 and sets pmg-eval's --seed itself")
+    check_seeds("error_breakdown", a.seeds, eval_args)
     res = breakdown(collect(eval_args, a.seeds, a.replay, a.variant), bins, a.lerp_below)
     print(render(res))
     if a.json:

@@ -17,7 +17,6 @@ store of ``replay_eval.py record`` answers the network's calls, so a run takes s
 
 from __future__ import annotations
 
-import argparse
 import contextlib
 import json
 import sys
@@ -77,20 +76,13 @@ def render(res: dict, slack: int) -> str:
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if "--" not in argv:
-        raise SystemExit("foot_lift: pmg-eval's arguments go after --")
-    cut = argv.index("--")
-    p = argparse.ArgumentParser(prog="foot_lift.py", description=__doc__.split("\n\n")[0])
-    p.add_argument("--seeds", type=int, help="pool pmg-eval runs with --seed 0..N-1")
-    p.add_argument("--replay", help="a store of replay_eval.py record ({seed} in the path: the run's seed)")
+    p, own, eval_args = error_breakdown.runs_parser("foot_lift", __doc__.split("\n\n")[0],
+                                                    list(sys.argv[1:] if argv is None else argv))
     p.add_argument("--height", type=float, default=0.05, help="planted below this ball height (m, default 0.05)")
     p.add_argument("--slack", type=int, default=3, help="frames of difference counted as on time (default 3)")
     p.add_argument("--json", help="write the table here too")
-    a = p.parse_args(argv[:cut])
-    eval_args = argv[cut + 1:]
-    if a.seeds is not None and (a.seeds < 1 or "--seed" in eval_args):
-        raise SystemExit("foot_lift: --seeds must be >= 1 and sets pmg-eval's --seed itself")
+    a = p.parse_args(own)
+    error_breakdown.check_seeds("foot_lift", a.seeds, eval_args)
     if not a.height > 0 or a.slack < 0:
         raise SystemExit("foot_lift: --height must be positive and --slack at least 0")
     with contextlib.redirect_stdout(sys.stderr):  # pmg-eval's own report: not the table
