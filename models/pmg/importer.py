@@ -10,6 +10,8 @@ For every ``*.bvh`` / ``*.bvh.gz`` under ``--src`` (file name
 
 1. BVH -> forward kinematics -> the 22 HumanML3D joints by the joint map (metres, +Y up)
    -> 20 fps by linear interpolation of positions (:mod:`pmg.bvh`).
+   A first frame in T-pose before a take that does not stand in one (the rig's rest pose,
+   which some conversions put there) is dropped, with a warning.
 2. Sanity checks (finite, leg length, head above pelvis, enough frames); a clip that
    fails is skipped and reported with its reason, never dropped silently.
 3. Clips with more than ``--max-frames`` (196) feature frames are cut into equal,
@@ -20,7 +22,9 @@ For every ``*.bvh`` / ``*.bvh.gz`` under ``--src`` (file name
    those features: the retargeted, canonical joints the features decode to, frame for
    frame (N-1 frames, as HumanML3D's ``new_joints``).
 5. ``texts/<id>.txt``: ``--captions`` (3) template captions (:mod:`pmg.captions`), one
-   ``caption#word/POS ...#0.0#0.0`` line each.
+   ``caption#word/POS ...#0.0#0.0`` line each. ``--texts FILE`` gives a clip its own
+   captions instead (lines ``<clip id><TAB><caption>``, one per caption), and so imports
+   clips of any file name: takes of another rig or studio, captioned by hand.
 6. ``--mirror``: ``M<id>`` from ``pmg.motion.mirror_joints`` of the mapped joints, with
    left/right swapped in its captions.
 7. Splits by take (every file is one take; the actors are not labelled): within each
@@ -176,6 +180,49 @@ class _Job:
     captions: int
     max_frames: int
     min_frames: int
+    texts: tuple[str, ...] = ()  # the clip's captions from --texts (else from the templates)
+
+
+def read_texts(path: Path) -> dict[str, list[str]]:
+    """{clip id: [caption, ...]} of a ``--texts`` file: lines ``<clip id><TAB><caption>``,
+    one per caption, in order; blank lines are skipped. A caption may not hold ``#``, which
+    separates the fields of a HumanML3D text line. Errors name the file and line."""
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except (OSError, UnicodeDecodeError) as e:
+        raise ValueError(f"{path}: cannot read --texts: {e}") from e
+    out: dict[str, list[str]] = {}
+    for n, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        cid, sep, caption = line.partition("\t")
+        cid, caption = cid.strip(), caption.strip()
+        if not sep or not cid or not caption:
+            raise ValueError(f"{path}:{n}: expected '<clip id><TAB><caption>'")
+        if "#" in caption:
+            raise ValueError(f"{path}:{n}: a caption may not contain '#' (it separates a HumanML3D text line's fields)")
+        out.setdefault(cid, []).append(caption)
+    if not out:
+        raise ValueError(f"{path}: no captions")
+    return out
+
+
+def is_t_pose(j: np.ndarray) -> bool:
+    """Whether joints [22, 3] (+Y up) stand in a T-pose: both wrists within 5 cm of their
+    shoulders' height and more than 40 cm out to the side of them."""
+    w, s = j[[20, 21]], j[[16, 17]]
+    return bool(np.all(np.abs(w[:, 1] - s[:, 1]) < 0.05)
+                and np.all(np.linalg.norm((w - s)[:, [0, 2]], axis=1) > 0.4))
+
+
+def drop_rest_pose(j: np.ndarray) -> tuple[np.ndarray, bool]:
+    """(joints [N, 22, 3] without a leading T-pose frame, whether one was dropped). Some
+    conversions put the rig's rest pose before the take; the body then jumps from it to
+    the take's first pose in one frame. A take whose second frame is a T-pose too keeps
+    it (it stands in one)."""
+    if len(j) > 1 and is_t_pose(j[0]) and not is_t_pose(j[1]):
+        return j[1:], True
+    return j, False
 
 
 def check_joints(j: np.ndarray) -> tuple[str | None, list[str]]:
@@ -202,16 +249,17 @@ def process_clip(job: _Job) -> Result:
     c = job.clip
     res = Result(id=c.id, ok=False, split=job.split, content=c.content, style=c.style)
     try:
-        if not c.content:
-            res.reason = "file name is not <group>_<content>_<style>_<take>"
-            return res
         tmpl = capmod.load_templates()
-        tmpl.actions(c.content)
-        tmpl.style(c.style)
+        if not job.texts:
+            if not c.content:
+                res.reason = "file name is not <group>_<content>_<style>_<take>, and --texts has no caption for it"
+                return res
+            tmpl.actions(c.content)
+            tmpl.style(c.style)
         jm = bvhmod.load_joint_map(job.map_path)
         b = bvhmod.load_bvh(c.path)
         res.source_frames, res.source_fps = b.num_frames, b.fps
-        mapped = jm.apply(b)
+        mapped, rest = drop_rest_pose(jm.apply(b))
         joints = bvhmod.resample(mapped, b.fps, FPS)
         res.frames_20fps = len(joints)
         n_feat = len(joints) - 1
@@ -219,15 +267,21 @@ def process_clip(job: _Job) -> Result:
             res.reason = f"too short: {n_feat} frames at {FPS} fps (< --min-frames {job.min_frames})"
             return res
         why, res.warnings = check_joints(joints)
+        if rest:
+            res.warnings.append("dropped the first frame: a T-pose before the take (a conversion's rest pose)")
         if why:
             res.reason = why
             return res
-        caps = capmod.make_captions(c.content, c.style, c.id, job.captions, templates=tmpl)
+        if job.texts:
+            caps = list(job.texts)
+            mcaps = [capmod.mirror_text(t, tmpl) for t in caps]
+        else:
+            caps = capmod.make_captions(c.content, c.style, c.id, job.captions, templates=tmpl)
+            mcaps = capmod.make_captions(c.content, c.style, c.id, job.captions, mirrored=True, templates=tmpl)
         out = Path(job.out)
         wins = windows(n_feat, job.max_frames)
         variants = [(False, joints, caps)]
         if job.mirror:
-            mcaps = capmod.make_captions(c.content, c.style, c.id, job.captions, mirrored=True, templates=tmpl)
             variants.append((True, motion.mirror_joints(joints), mcaps))
         for mirrored, jj, cc in variants:
             for w, (a, b_) in enumerate(wins):
@@ -319,7 +373,7 @@ def print_summary(s: dict, out: Path, file=None) -> None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="pmg-import-bvh",
-        description="Import labelled BVH clips (<group>_<content>_<style>_<take>.bvh[.gz]) into the "
+        description="Import labelled BVH clips (<group>_<content>_<style>_<take>.bvh[.gz], or any name captioned by --texts) into the "
                     "HumanML3D layout: new_joints/, new_joint_vecs/, texts/, split files, pmg_mean/std.")
     ap.add_argument("--src", required=True, type=Path, help="folder searched recursively for *.bvh and *.bvh.gz")
     ap.add_argument("--map", required=True, help="joint map: a bundled name (bandai_namco) or a .toml path")
@@ -329,7 +383,10 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--include", action="append", default=None, metavar="GLOB",
                     help="import only clip ids matching this glob (repeatable)")
     ap.add_argument("--workers", type=int, default=1, help="worker processes (default 1)")
-    ap.add_argument("--captions", type=int, default=3, help="captions per clip (default 3)")
+    ap.add_argument("--captions", type=int, default=3, help="template captions per clip (default 3)")
+    ap.add_argument("--texts", type=Path, default=None, metavar="FILE",
+                    help="captions of your own: lines '<clip id><TAB><caption>' (one per caption); "
+                         "a clip named here may have any file name")
     ap.add_argument("--max-frames", type=int, default=DEFAULT_MAX_FRAMES,
                     help="cut longer clips into equal windows of at most this many frames (0: never; default 196)")
     ap.add_argument("--min-frames", type=int, default=2,
@@ -377,7 +434,19 @@ def main(argv: list[str] | None = None) -> int:
     if not all_clips:
         print(f"pmg-import-bvh: no .bvh or .bvh.gz files under {args.src}", file=sys.stderr)
         return 2
-    split_of = assign_splits([c for c in all_clips if c.content], args.val_frac, args.test_frac)
+    texts: dict[str, list[str]] = {}
+    if args.texts is not None:
+        try:
+            texts = read_texts(args.texts)
+        except ValueError as e:
+            print(f"pmg-import-bvh: {e}", file=sys.stderr)
+            return 2
+        unknown = sorted(set(texts) - {c.id for c in all_clips})
+        if unknown:
+            print(f"pmg-import-bvh: {args.texts} captions clips that are not under {args.src}: "
+                  f"{', '.join(unknown[:5])}{' ...' if len(unknown) > 5 else ''}", file=sys.stderr)
+            return 2
+    split_of = assign_splits([c for c in all_clips if c.content or c.id in texts], args.val_frac, args.test_frac)
     clips = select_subset(all_clips, args.limit, args.include)
     if not clips:
         print("pmg-import-bvh: no clip matches --include", file=sys.stderr)
@@ -385,7 +454,7 @@ def main(argv: list[str] | None = None) -> int:
     _prepare_out(args.out, args.overwrite)
     jobs = [_Job(clip=c, split=split_of.get(c.id, "train"), out=str(args.out), map_path=jm.path,
                  mirror=args.mirror, captions=args.captions, max_frames=args.max_frames,
-                 min_frames=args.min_frames) for c in clips]
+                 min_frames=args.min_frames, texts=tuple(texts.get(c.id, ()))) for c in clips]
     print(f"pmg-import-bvh: {len(jobs)} clips from {args.src} with map {jm.name} ({jm.path}), "
           f"{args.workers} worker(s){', mirrored' if args.mirror else ''}", flush=True)
     results: list[Result] = []

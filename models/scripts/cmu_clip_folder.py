@@ -41,6 +41,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pmg import bvh as bvhmod  # noqa: E402
+from pmg import importer  # noqa: E402
 from pmg import motion  # noqa: E402
 
 UNIT = 2.54 / 0.45 / 100.0  # CMU's length unit (inches / 0.45) in metres
@@ -250,14 +251,6 @@ def amc_joints(tip: dict[str, np.ndarray]) -> np.ndarray:
 # --------------------------------------------------------------------------------------------
 
 
-def t_pose(j: np.ndarray) -> bool:
-    """Whether joints [22, 3] (+Y up) stand in a T-pose: both wrists within 5 cm of their
-    shoulders' height and more than 40 cm out to the side of them."""
-    w, s = j[[20, 21]], j[[16, 17]]
-    return bool(np.all(np.abs(w[:, 1] - s[:, 1]) < 0.05)
-                and np.all(np.linalg.norm((w - s)[:, [0, 2]], axis=1) > 0.4))
-
-
 def bvh_joints(path: Path) -> np.ndarray:
     """[T, 22, 3] of a BVH take at its own rate: the cgspeed or the CC_Base skeleton, by
     its joint names; a leading T-pose frame dropped."""
@@ -266,9 +259,7 @@ def bvh_joints(path: Path) -> np.ndarray:
         jmap = bvhmod.load_joint_map("cc_base")
     else:
         jmap = bvhmod.joint_map_from_dict(BVH_MAP)
-    j = jmap.apply(b)
-    if len(j) > 1 and t_pose(j[0]) and not t_pose(j[1]):
-        j = j[1:]
+    j, _ = importer.drop_rest_pose(jmap.apply(b))
     return bvhmod.resample(j, b.fps, FPS)
 
 

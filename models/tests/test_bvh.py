@@ -7,7 +7,7 @@ import gzip
 import numpy as np
 import pytest
 
-from pmg import bvh
+from pmg import bvh, importer
 from pmg.bvh import BvhError
 from script_support import load_script
 from shared_folder import SHARED
@@ -344,7 +344,9 @@ def test_cmu_clip_folder_reads_a_cc_base_take_and_drops_its_leading_t_pose(tmp_p
     plain = tmp_path / "05_02.bvh"
     plain.write_text(_cc_bvh(frames=7))
     mapped = bvh.bvh_to_joints(bvh.load_bvh(with_t), "cc_base", fps=None)
-    assert F.t_pose(mapped[0]) and not F.t_pose(mapped[1])
+    assert importer.is_t_pose(mapped[0]) and not importer.is_t_pose(mapped[1])
+    assert len(importer.drop_rest_pose(mapped)[0]) == 6
+    assert len(importer.drop_rest_pose(np.repeat(mapped[:1], 3, axis=0))[0]) == 3  # it stands in one: kept
     kept = F.bvh_joints(plain)
     dropped = F.bvh_joints(with_t)
     assert len(kept) == bvh.resample_length(7, 60.0, F.FPS) == 3

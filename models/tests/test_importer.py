@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from pmg import bvh
 from pmg import captions as cap
 from pmg import importer
 from shared_folder import SHARED
@@ -241,6 +242,67 @@ def test_import_end_to_end(tmp_path, capsys):
     item = ds[0]
     assert item["motion"].shape[1] == 267 and item["text"]
     assert pdata.MotionDataset(out, "train", seed=0, min_frames=10).counts["clips_kept"] == 8
+
+
+def test_import_with_captions_of_ones_own(tmp_path, capsys):
+    """--texts: clips of any file name take their captions from the file (every line of
+    theirs, in order; mirrored with the side words swapped); a clip it does not caption
+    needs a labelled name; a file that captions a clip not under --src, or has a malformed
+    line, stops the import with the file and line."""
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "studio_take_7.bvh.gz").symlink_to(BANDAI / E2E[0])  # the left-hand wave, renamed
+    (src / "uncaptioned.bvh.gz").symlink_to(BANDAI / E2E[1])
+    texts = tmp_path / "texts.tsv"
+    texts.write_text("studio_take_7\tsomeone waves with the left hand\n\n"
+                     "studio_take_7\ta person greets with their left arm\n")
+    out = tmp_path / "out"
+    rc = importer.main(["--src", str(src), "--map", "bandai_namco", "--out", str(out), "--mirror",
+                        "--texts", str(texts)])
+    assert rc == 0
+    summary = json.loads((out / "import_summary.json").read_text())
+    assert summary["clips_imported"] == 1
+    assert not [c for c in summary["clips"] if c["id"] == "studio_take_7"][0]["warnings"]
+    assert "--texts has no caption for it" in summary["skipped"]["uncaptioned"]
+    assert set((out / "all.txt").read_text().split()) == {"studio_take_7", "Mstudio_take_7"}
+    lines = (out / "texts" / "studio_take_7.txt").read_text().splitlines()
+    assert [line.split("#")[0] for line in lines] == ["someone waves with the left hand",
+                                                        "a person greets with their left arm"]
+    assert lines[0] == cap.text_line("someone waves with the left hand")  # word/POS tokens, as HumanML3D
+    mirrored = [line.split("#")[0] for line in (out / "texts" / "Mstudio_take_7.txt").read_text().splitlines()]
+    assert mirrored == ["someone waves with the right hand", "a person greets with their right arm"]
+    j = np.load(out / "new_joints" / "studio_take_7.npy")
+    assert j[:, 20, 1].max() > j[:, 21, 1].max() + 0.3  # the same motion: the left wrist goes up
+    capsys.readouterr()
+
+    for body, words in (("studio_take_7 no tab\n", r"texts\.tsv:1: expected '<clip id><TAB><caption>'"),
+                        ("studio_take_7\t\n", r"texts\.tsv:1: expected"),
+                        ("\nstudio_take_7\ta #hash\n", r"texts\.tsv:2: a caption may not contain '#'"),
+                        ("\n", r"texts\.tsv: no captions"),
+                        ("studio_take_7\twaves\nnot_here\twaves\n", r"captions clips that are not under .*: not_here")):
+        texts.write_text(body)
+        rc = importer.main(["--src", str(src), "--map", "bandai_namco", "--out", str(tmp_path / "o2"),
+                            "--texts", str(texts)])
+        assert rc == 2
+        assert re.search(words, capsys.readouterr().err), body
+    assert not (tmp_path / "o2").exists()  # nothing written
+
+
+def test_import_drops_a_leading_t_pose(tmp_path):
+    """A take whose first frame is the rig's T-pose (a CC_Base conversion, 13 frames at 60
+    fps) is imported from its second frame, with a warning."""
+    from test_bvh import _cc_bvh
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "cc_take.bvh").write_text(_cc_bvh(frames=13, t_pose_first=True))
+    (tmp_path / "t.tsv").write_text("cc_take\ta person stands still\n")
+    out = tmp_path / "out"
+    assert importer.main(["--src", str(src), "--map", "cc_base", "--out", str(out), "--texts", str(tmp_path / "t.tsv"),
+                          "--no-mean-std"]) == 0
+    (clip,) = json.loads((out / "import_summary.json").read_text())["clips"]
+    assert clip["ok"] and any("T-pose" in w for w in clip["warnings"])
+    assert clip["frames_20fps"] == bvh.resample_length(12, 60.0, importer.FPS) == 4  # 13 frames would give 5
 
 
 def test_import_errors(tmp_path, capsys):
