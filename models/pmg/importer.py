@@ -272,17 +272,16 @@ def process_clip(job: _Job) -> Result:
         if why:
             res.reason = why
             return res
-        if job.texts:
-            caps = list(job.texts)
-            mcaps = [capmod.mirror_text(t, tmpl) for t in caps]
-        else:
-            caps = capmod.make_captions(c.content, c.style, c.id, job.captions, templates=tmpl)
-            mcaps = capmod.make_captions(c.content, c.style, c.id, job.captions, mirrored=True, templates=tmpl)
+        def captions(mirrored: bool) -> list[str]:
+            if job.texts:
+                return [capmod.mirror_text(t, tmpl) for t in job.texts] if mirrored else list(job.texts)
+            return capmod.make_captions(c.content, c.style, c.id, job.captions, mirrored=mirrored, templates=tmpl)
+
         out = Path(job.out)
         wins = windows(n_feat, job.max_frames)
-        variants = [(False, joints, caps)]
+        variants = [(False, joints, captions(False))]
         if job.mirror:
-            variants.append((True, motion.mirror_joints(joints), mcaps))
+            variants.append((True, motion.mirror_joints(joints), captions(True)))
         for mirrored, jj, cc in variants:
             for w, (a, b_) in enumerate(wins):
                 sid = ("M" if mirrored else "") + c.id + (f"_w{w}" if len(wins) > 1 else "")
@@ -373,8 +372,9 @@ def print_summary(s: dict, out: Path, file=None) -> None:
 def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="pmg-import-bvh",
-        description="Import labelled BVH clips (<group>_<content>_<style>_<take>.bvh[.gz], or any name captioned by --texts) into the "
-                    "HumanML3D layout: new_joints/, new_joint_vecs/, texts/, split files, pmg_mean/std.")
+        description="Import labelled BVH clips (<group>_<content>_<style>_<take>.bvh[.gz], or any name "
+                    "captioned by --texts) into the HumanML3D layout: new_joints/, new_joint_vecs/, texts/, "
+                    "split files, pmg_mean/std.")
     ap.add_argument("--src", required=True, type=Path, help="folder searched recursively for *.bvh and *.bvh.gz")
     ap.add_argument("--map", required=True, help="joint map: a bundled name (bandai_namco) or a .toml path")
     ap.add_argument("--out", required=True, type=Path, help="output dataset folder")

@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 import error_breakdown  # noqa: E402
+from pmg import evaluate  # noqa: E402  (on the path error_breakdown puts pmg on)
 
 BALLS = (10, 11)
 
@@ -37,7 +38,7 @@ def lift_frames(x: np.ndarray, a: int, end: int, foot: int, height: float) -> in
     return int(up[0]) + 1 if len(up) else None
 
 
-def timing(placements: list[dict], height: float = 0.05, slack: int = 3) -> dict:
+def timing(placements: list[dict], height: float = evaluate.PLANT_HEIGHT, slack: int = 3) -> dict:
     """{"given_G": {column: {"feet", "real_median", "real_mean", "model_median",
     "model_mean", "later", "earlier"}}} over the placements of error_breakdown.collect."""
     pairs: dict = {}
@@ -78,7 +79,8 @@ def render(res: dict, slack: int) -> str:
 def main(argv: list[str] | None = None) -> int:
     p, own, eval_args = error_breakdown.runs_parser("foot_lift", __doc__.split("\n\n")[0],
                                                     list(sys.argv[1:] if argv is None else argv))
-    p.add_argument("--height", type=float, default=0.05, help="planted below this ball height (m, default 0.05)")
+    p.add_argument("--height", type=float, default=evaluate.PLANT_HEIGHT,
+                   help=f"planted below this ball height (m, default pmg-eval's {evaluate.PLANT_HEIGHT:g})")
     p.add_argument("--slack", type=int, default=3, help="frames of difference counted as on time (default 3)")
     p.add_argument("--json", help="write the table here too")
     a = p.parse_args(own)
