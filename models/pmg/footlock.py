@@ -14,6 +14,16 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    swing low, and the height rule made two steps and the swing between them one long
    contact run, which the reach rule (step 2) then cut, so the foot slid to its next pin
    along the floor during what was a step;
+1b. (``steps``, the ball's spans only; ``carve``) where a span holds two given frames (or
+   has one next to it, as in step 2) whose balls stand more than STEP_MIN apart, the
+   foot steps from the one to the other: ``ceil(d / STEP_MAX)`` steps of STEP_FRAMES
+   frames each, one in each equal part of the gap, where the model's ball moves
+   farthest, are cut out of the span (both joints of the foot out of contact there)
+   and lifted as swings are (step 6). Before, step 2's pins moved on the straight line
+   from the one keyframe's ball to the other's, and the foot glided along the floor:
+   on HumanML3D's clip 012314 (a tennis serve) with keyframes 2.1 to 4.3 s apart, at
+   0.4 to 1.4 m/s all the way from one to the next, where the real feet step
+   (docs/default-model.md, "Steps instead of a glide");
 2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
    given frame and none is next to it; else at those given frames' positions (so a
    keyframe is never moved), held before the first and after the last and moving
@@ -126,6 +136,13 @@ SWING_CLEARANCE = 0.08
 #: frames or given frames) at most 2 BRIDGE frames apart are bridged instead.
 BRIDGE = 8
 CONTACT_ON = 0.5
+#: A ball in contact at two given frames of one span that stand farther apart than this
+#: (XZ, metres) steps from the one to the other (``steps``) ...
+STEP_MIN = 0.10
+#: ... in steps of at most this length: a walking stride, one foot's travel per swing.
+STEP_MAX = 1.5
+#: A step's swing, in frames (0.4 s at 20 fps, a walking swing's).
+STEP_FRAMES = 8
 # (hip, knee, ankle, foot, contact column of ankle, contact column of foot), per leg
 LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
 REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
@@ -256,6 +273,69 @@ def swings(channel: np.ndarray) -> list[tuple[int, int]]:
     return [(lo, hi) for lo, hi in runs(~on) if lo > 0 and hi < len(on) and hi - lo >= SWING_MIN]
 
 
+def _xz_distance(p: np.ndarray, a: int, b: int) -> float:
+    """|p[b].xz - p[a].xz| of one joint's track p [N, 3]."""
+    dx, dz = float(p[b, 0] - p[a, 0]), float(p[b, 2] - p[a, 2])
+    return float(np.sqrt(dx * dx + dz * dz))
+
+
+def _step_at(p: np.ndarray, s0: int, s1: int, length: int) -> int:
+    """The first frame of the ``length`` frames within s0..s1 - 1 over which the track p
+    [N, 3] moves farthest (XZ, from the frame before them to the frame after; the first
+    such when several tie)."""
+    best, at = -1.0, s0
+    for s in range(s0, s1 - length + 1):
+        m = _xz_distance(p, s - 1, s + length)
+        if m > best:
+            best, at = m, s
+    return at
+
+
+def steps(contact: np.ndarray, joints: np.ndarray, given: np.ndarray) -> list[list[tuple[int, int]]]:
+    """Per leg (``LEGS`` order), the steps [lo, hi) cut into its ball's contact spans (step
+    1b). For two given frames a < b in one span of the ball's ``contact`` [N, 4] (or next
+    to it, as for the pins of step 2) whose balls stand more than STEP_MIN apart (XZ):
+    ``n = ceil(d / STEP_MAX)`` steps, one in each of the n equal parts of a..b, each
+    ``min(STEP_FRAMES, s1 - s0)`` frames within s0 = ceil(part start) + 1 .. s1 =
+    floor(part end) - 1 (none when that is under SWING_MIN), where the model's ball moves
+    farthest (``_step_at``). Why: the pins of such a span move on a straight line from
+    one keyframe's ball to the other's, and the foot glided along the floor at a constant
+    speed where a real foot steps (module doc, step 1b)."""
+    given = np.asarray(given, dtype=bool)
+    n_frames = len(given)
+    g = np.nonzero(given)[0]
+    out: list[list[tuple[int, int]]] = []
+    for leg in LEGS:
+        foot, cf = leg[3], leg[5]
+        p = np.asarray(joints, dtype=np.float64)[:, foot]
+        found = []
+        for lo, hi in runs(np.asarray(contact)[:, cf] > CONTACT_ON):
+            near = [int(t) for t in g if max(lo - 1, 0) <= t < min(hi + 1, n_frames)]
+            for a, b in zip(near, near[1:]):
+                d = _xz_distance(p, a, b)
+                if d <= STEP_MIN:
+                    continue
+                n = int(np.ceil(d / STEP_MAX))
+                for i in range(n):
+                    s0 = int(np.ceil(a + i * (b - a) / n)) + 1
+                    s1 = int(np.floor(a + (i + 1) * (b - a) / n)) - 1
+                    length = min(STEP_FRAMES, s1 - s0)
+                    if length >= SWING_MIN:
+                        at = _step_at(p, s0, s1, length)
+                        found.append((at, at + length))
+        out.append(found)
+    return out
+
+
+def carve(contact: np.ndarray, leg_steps: list[list[tuple[int, int]]]) -> np.ndarray:
+    """``contact`` [N, 4] with both joints of a leg out of contact in its ``steps``."""
+    out = np.array(contact, dtype=np.float64, copy=True)
+    for leg, found in zip(LEGS, leg_steps):
+        for lo, hi in found:
+            out[lo:hi, [leg[4], leg[5]]] = 0.0
+    return out
+
+
 def contacts(channels: np.ndarray, joints: np.ndarray, floor: float, contact_height) -> np.ndarray:
     """Contact [N, 4] (1.0 or the channel) of the 4 foot joints (step 1): the raw contact
     ``channels`` [N, 4], raised to 1 where the joint of ``joints`` [N, 22, 3] is less than
@@ -270,18 +350,20 @@ def contacts(channels: np.ndarray, joints: np.ndarray, floor: float, contact_hei
 
 
 def lift_swings(joints: np.ndarray, channels: np.ndarray, given: np.ndarray, lengths: np.ndarray,
-                floor: float) -> np.ndarray:
+                floor: float, leg_steps: list[list[tuple[int, int]]] | None = None) -> np.ndarray:
     """Joints [N, 22, 3] with each foot raised in its swings (step 6): at frame t of a
-    swing lo..hi of the ball's channel (``swings``; none holding a given frame) the ball
-    and the ankle go up by what the ball lacks of ``floor + SWING_CLEARANCE sin(pi u)``,
-    ``u = (t - lo + 1) / (hi - lo + 1)``, by the leg IK of step 5. ``channels`` [N, 4]
-    the raw contact channels, ``lengths`` [N, 22] the bone lengths."""
+    swing lo..hi of the ball's channel (``swings``; none holding a given frame) or of one
+    of its leg's ``leg_steps`` (``steps``; none by default) the ball and the ankle go up by
+    what the ball lacks of ``floor + SWING_CLEARANCE sin(pi u)``, ``u = (t - lo + 1) / (hi
+    - lo + 1)``, by the leg IK of step 5. ``channels`` [N, 4] the raw contact channels,
+    ``lengths`` [N, 22] the bone lengths."""
     out = np.array(joints, dtype=np.float64, copy=True)
     channels = np.asarray(channels, dtype=np.float64)
     given = np.asarray(given, dtype=bool)
-    for leg in LEGS:
+    leg_steps = leg_steps or [[] for _ in LEGS]
+    for leg, found in zip(LEGS, leg_steps):
         ankle, foot, cf = leg[2], leg[3], leg[5]
-        for lo, hi in swings(channels[:, cf]):
+        for lo, hi in swings(channels[:, cf]) + list(found):
             if given[lo:hi].any():
                 continue
             for t in range(lo, hi):

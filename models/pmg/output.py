@@ -12,7 +12,8 @@ order (docs/contract.md section 7).
    reference skeleton without keyframes);
 3. ``pmg.footlock``: feet pinned while in contact: the contact channels, or a foot
    joint within the bundle's contact height of the floor outside the channels' swings
-   (``foot_lock``); then each foot raised in its swings to clear the floor;
+   (``foot_lock``), a foot planted at two keyframes that stand apart stepping from the
+   one to the other; then each foot raised in its swings and steps to clear the floor;
 4. ``pmg.floor``: the body lifted where a foot is below the floor, and a foot still
    below it next to a given frame (where the lift fades out) raised by leg IK;
 5. given frames are set to the given poses exactly (the stages above reproduce them to
@@ -67,8 +68,9 @@ def run_stages(decoded: np.ndarray, channels: np.ndarray, given: np.ndarray, off
     p = out["skeleton"]
     if foot_lock:
         contact = footlock.contacts(channels, p, level, contact_height)
-        p = out["lock"] = footlock.lock_feet(p, contact, given, lengths)
-        p = out["swings"] = footlock.lift_swings(p, channels, given, lengths, level)
+        steps = footlock.steps(contact, p, given)
+        p = out["lock"] = footlock.lock_feet(p, footlock.carve(contact, steps), given, lengths)
+        p = out["swings"] = footlock.lift_swings(p, channels, given, lengths, level, steps)
     out["floor"] = floor.plant(floor.lift(p, given, level), given, level, lengths)
     return out
 

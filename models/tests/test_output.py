@@ -250,6 +250,83 @@ def test_a_span_next_to_a_given_frame_is_pinned_where_the_keyframe_has_the_foot(
     np.testing.assert_allclose(out[6:12, 10][:, [0, 2]], np.repeat(joints[12:13, 10][:, [0, 2]], 6, 0), atol=1e-9)
 
 
+def test_steps_are_cut_between_two_keyframes_whose_feet_stand_apart():
+    """steps: per leg, ceil(d / STEP_MAX) swings of STEP_FRAMES frames between two given
+    frames of one ball span (or next to it) standing more than STEP_MIN apart, each in its
+    equal part of the gap where the model's ball moves farthest; none for a pair closer
+    than STEP_MIN, a span with one given frame, or two given frames in different spans."""
+    assert (footlock.STEP_MIN, footlock.STEP_MAX, footlock.STEP_FRAMES) == (0.10, 1.5, 8)
+    n = 60
+    joints = np.repeat(_pose()[None], n, axis=0)
+    ball = joints[:, 10].copy()
+    # the model's left ball: still, then 2 m forward over frames 10..50, fastest at 17 and 41
+    speed = np.exp(-0.5 * ((np.arange(n) - 17.2) / 2.0) ** 2) + np.exp(-0.5 * ((np.arange(n) - 41.3) / 2.0) ** 2)
+    joints[:, 10, 0] = ball[:, 0] + 2.0 * np.cumsum(speed) / speed.sum()
+    contact = np.zeros((n, 4))
+    contact[:, 1] = 1.0  # the left ball in contact throughout (the model's channel)
+    contact[:, 3] = 1.0  # the right ball too: it does not move
+    given = np.zeros(n, bool)
+    given[[5, 55]] = True
+    left, right = footlock.steps(contact, joints, given)
+    assert right == []
+    # 2 m: two steps, in 6..29 and 31..54 (the parts 5..30 and 30..55 less their ends)
+    assert left == [(13, 21), (37, 45)]
+    # a given frame just next to the span counts; one closer than STEP_MIN does not
+    contact[:5, 1] = 0.0
+    contact[56:, 1] = 0.0
+    assert footlock.steps(contact, joints, given)[0] == [(13, 21), (37, 45)]
+    given[:] = False
+    given[[5, 9]] = True  # the ball still between them
+    assert footlock.steps(contact, joints, given) == [[], []]
+    # two given frames in two spans: the swing between them is the model's own
+    given[:] = False
+    given[[5, 55]] = True
+    contact[28:32, 1] = 0.0
+    assert footlock.steps(contact, joints, given)[0] == []
+    # carve: both joints of the foot out of contact in a step
+    contact = np.ones((n, 4))
+    carved = footlock.carve(contact, [[(13, 21)], [(2, 5)]])
+    assert (carved[13:21, :2] == 0).all() and (carved[2:5, 2:] == 0).all()
+    assert carved.sum() == contact.sum() - 2 * 8 - 2 * 3
+
+
+def test_a_foot_planted_at_two_keyframes_apart_steps_instead_of_gliding():
+    """A ball in contact from one keyframe to the next 30 cm away: held at the first
+    keyframe's position, one lifted step, held at the second's; before, its pin moved
+    on the line between them and the foot glided along the floor the whole way."""
+    n = 41
+    level = -0.05
+    pose = _pose()
+    pose[[4, 5], 2] += 0.2  # knees forward: a bent leg that reaches the held foot
+    pose[:, 1] += level - pose[[10, 11], 1].min()  # the lower ball on the floor
+    joints = np.repeat(pose[None], n, axis=0)
+    joints[:, :, 0] += 0.01 * np.arange(n)[:, None]  # the whole body slides 1 cm per frame
+    lens = np.broadcast_to(bone_lengths(pose), (n, 22)).copy()
+    given = np.zeros(n, bool)
+    given[[5, 35]] = True
+    contact = np.zeros((n, 4))
+    contact[:, 1] = 1.0  # the left ball in contact throughout
+    channels = contact.copy()
+    found = footlock.steps(contact, joints, given)
+    assert len(found[0]) == 1 and found[1] == []
+    lo, hi = found[0][0]
+    assert hi - lo == footlock.STEP_FRAMES and 6 <= lo and hi <= 34
+    locked = footlock.lock_feet(joints, footlock.carve(contact, found), given, lens)
+    out = footlock.lift_swings(locked, channels, given, lens, level, found)
+    xz = out[:, 10][:, [0, 2]]
+    np.testing.assert_allclose(xz[6:lo], np.repeat(joints[5:6, 10][:, [0, 2]], lo - 6, 0), atol=1e-9)
+    np.testing.assert_allclose(xz[hi:35], np.repeat(joints[35:36, 10][:, [0, 2]], 35 - hi, 0), atol=1e-9)
+    assert (np.diff(xz[lo - 1:hi + 1, 0]) > 0).all()  # the step goes forward all the way
+    u = (np.arange(lo, hi) - lo + 1) / (hi - lo + 1)
+    assert (out[lo:hi, 10, 1] >= level + footlock.SWING_CLEARANCE * np.sin(np.pi * u) - 1e-6).all()
+    np.testing.assert_array_equal(out[given], joints[given])
+    np.testing.assert_allclose(bone_lengths(out[6:35])[:, 1:], lens[6:35, 1:], atol=1e-9)
+    # the lock as it was, without the steps: the ball glides on the keyframes' line
+    glide = footlock.lock_feet(joints, contact, given, lens)
+    np.testing.assert_allclose(glide[20, 10, 0], 0.5 * (joints[5, 10, 0] + joints[35, 10, 0]), atol=1e-9)
+    assert np.abs(out[6:35, 10, 0] - glide[6:35, 10, 0]).max() > 0.1
+
+
 def test_a_foot_near_the_floor_is_in_contact_whatever_its_channel():
     h = (0.12, 0.05, 0.12, 0.05)
     level = -0.1

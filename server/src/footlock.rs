@@ -57,6 +57,13 @@ pub const SWING_MIN: usize = 3;
 /// In a swing the ball of the foot clears the floor by at least `SWING_CLEARANCE
 /// sin(pi u)` metres, u the share of the swing gone ([`lift_swings`]).
 pub const SWING_CLEARANCE: f64 = 0.08;
+/// A ball in contact at two given frames of one span that stand farther apart than this
+/// (XZ, metres) steps from the one to the other ([`steps`]) ...
+pub const STEP_MIN: f64 = 0.10;
+/// ... in steps of at most this length: a walking stride, one foot's travel per swing.
+pub const STEP_MAX: f64 = 1.5;
+/// A step's swing, in frames (0.4 s at 20 fps, a walking swing's).
+pub const STEP_FRAMES: i64 = 8;
 /// An ankle target is kept within this share of thigh + shin.
 pub const REACH: f64 = 1.0 - 1e-6;
 /// Per leg: hip, knee, ankle, foot, and the contact columns (of the 4) of ankle and foot.
@@ -271,6 +278,84 @@ pub fn swings(channel: &[f64]) -> Vec<(usize, usize)> {
         .collect()
 }
 
+/// `|p[b].xz - p[a].xz|` of one joint's track.
+fn xz_distance(p: &[[f64; 3]], a: usize, b: usize) -> f64 {
+    let (dx, dz) = (p[b][0] - p[a][0], p[b][2] - p[a][2]);
+    (dx * dx + dz * dz).sqrt()
+}
+
+/// The first frame of the `length` frames within `s0..s1` over which the track moves
+/// farthest (XZ, from the frame before them to the frame after; the first such when
+/// several tie).
+fn step_at(p: &[[f64; 3]], s0: usize, s1: usize, length: usize) -> usize {
+    let (mut best, mut at) = (-1.0, s0);
+    for s in s0..=s1 - length {
+        let m = xz_distance(p, s - 1, s + length);
+        if m > best {
+            (best, at) = (m, s);
+        }
+    }
+    at
+}
+
+/// Per leg ([`LEGS`] order), the steps `[lo, hi)` cut into its ball's contact spans
+/// (`pmg.footlock.steps`): for two given frames a < b in one span of the ball's
+/// `contact` (or next to it, as for the pins) whose balls stand more than [`STEP_MIN`]
+/// apart (XZ), `n = ceil(d / STEP_MAX)` steps, one in each of the n equal parts of a..b,
+/// each `min(STEP_FRAMES, s1 - s0)` frames within `s0 = ceil(part start) + 1 .. s1 =
+/// floor(part end) - 1` (none under [`SWING_MIN`]), where the model's ball moves
+/// farthest. Why: the pins of such a span move on the line from the one keyframe's ball
+/// to the other's, and the foot glided along the floor where a real foot steps.
+pub fn steps(contact: &[[f64; 4]], joints: &[Joints], given: &[bool]) -> Vec<Vec<(usize, usize)>> {
+    let n_frames = given.len();
+    LEGS.iter()
+        .map(|&(_, _, _, foot, _, cf)| {
+            let p: Vec<[f64; 3]> = joints.iter().map(|q| q[foot]).collect();
+            let on: Vec<bool> = contact.iter().map(|c| c[cf] > CONTACT_ON).collect();
+            let mut found = Vec::new();
+            for (lo, hi) in runs(&on) {
+                let near: Vec<usize> = (lo.saturating_sub(1)..(hi + 1).min(n_frames))
+                    .filter(|&t| given[t])
+                    .collect();
+                for w in near.windows(2) {
+                    let (a, b) = (w[0], w[1]);
+                    let d = xz_distance(&p, a, b);
+                    if d <= STEP_MIN {
+                        continue;
+                    }
+                    let n = (d / STEP_MAX).ceil() as usize;
+                    let edge = |i: usize| a as f64 + (i * (b - a)) as f64 / n as f64;
+                    for i in 0..n {
+                        let s0 = edge(i).ceil() as i64 + 1;
+                        let s1 = edge(i + 1).floor() as i64 - 1;
+                        let length = STEP_FRAMES.min(s1 - s0);
+                        if length >= SWING_MIN as i64 {
+                            let (s0, s1, length) = (s0 as usize, s1 as usize, length as usize);
+                            let at = step_at(&p, s0, s1, length);
+                            found.push((at, at + length));
+                        }
+                    }
+                }
+            }
+            found
+        })
+        .collect()
+}
+
+/// `contact` with both joints of a leg out of contact in its `steps` ([`steps`]).
+pub fn carve(contact: &[[f64; 4]], steps: &[Vec<(usize, usize)>]) -> Vec<[f64; 4]> {
+    let mut out = contact.to_vec();
+    for (&(_, _, _, _, ca, cf), found) in LEGS.iter().zip(steps) {
+        for &(lo, hi) in found {
+            for c in &mut out[lo..hi] {
+                c[ca] = 0.0;
+                c[cf] = 0.0;
+            }
+        }
+    }
+    out
+}
+
 /// Contact of the 4 foot joints per frame (1.0 or the channel): the raw contact
 /// `channels`, raised to 1 where the joint of `joints` is less than `contact_height`
 /// above `floor`, except in the channel's [`swings`] (`pmg.footlock.contacts`): the
@@ -304,23 +389,24 @@ pub fn contacts(
 }
 
 /// Joints with each foot raised in its swings (`pmg.footlock.lift_swings`): at frame t
-/// of a swing lo..hi of the ball's channel ([`swings`]; none holding a given frame) the
-/// ball and the ankle go up by what the ball lacks of `floor + SWING_CLEARANCE sin(pi
-/// u)`, `u = (t - lo + 1) / (hi - lo + 1)`, by the leg IK of the lock. In the swings of
-/// text-only walks the balls of the model's feet peak at 1.9 to 8.1 cm (median per
-/// prompt), the real Bandai walks' at 9.6: low, a swing reads as a shuffle.
-/// `channels[t]`: the raw contact channels.
+/// of a swing lo..hi of the ball's channel ([`swings`]; none holding a given frame) or
+/// of one of its leg's `steps` ([`steps`]) the ball and the ankle go up by what the ball
+/// lacks of `floor + SWING_CLEARANCE sin(pi u)`, `u = (t - lo + 1) / (hi - lo + 1)`, by
+/// the leg IK of the lock. In the swings of text-only walks the balls of the model's
+/// feet peak at 1.9 to 8.1 cm (median per prompt), the real Bandai walks' at 9.6: low,
+/// a swing reads as a shuffle. `channels[t]`: the raw contact channels.
 pub fn lift_swings(
     joints: &mut [Joints],
     channels: &[[f64; 4]],
     given: &[bool],
     lengths: &[Lengths],
     floor: f64,
+    steps: &[Vec<(usize, usize)>],
 ) {
-    for leg in LEGS {
+    for (leg, found) in LEGS.into_iter().zip(steps) {
         let (_, _, ankle, foot, _, cf) = leg;
         let channel: Vec<f64> = channels.iter().map(|c| c[cf]).collect();
-        for (lo, hi) in swings(&channel) {
+        for (lo, hi) in swings(&channel).into_iter().chain(found.iter().copied()) {
             if given[lo..hi].iter().any(|&g| g) {
                 continue;
             }
@@ -683,7 +769,7 @@ mod tests {
         let mut given = vec![false; n];
         given[16] = true;
         let mut out = joints.clone();
-        lift_swings(&mut out, &ch, &given, &lens, level);
+        lift_swings(&mut out, &ch, &given, &lens, level, &[vec![], vec![]]);
         for t in 4..12 {
             let u = (t - 3) as f64 / 9.0;
             let want = level + SWING_CLEARANCE * (std::f64::consts::PI * u).sin();
@@ -716,8 +802,115 @@ mod tests {
             .map(|p| p.map(|q| [q[0], q[1] + 1.0, q[2]]))
             .collect();
         let mut same = high.clone();
-        lift_swings(&mut same, &ch, &given, &lens, level);
+        lift_swings(&mut same, &ch, &given, &lens, level, &[vec![], vec![]]);
         assert_eq!(same, high);
+    }
+
+    /// The Python reference's case (`test_output.py::
+    /// test_steps_are_cut_between_two_keyframes_whose_feet_stand_apart`): its ball track
+    /// and its windows.
+    #[test]
+    fn steps_are_cut_between_two_keyframes_whose_feet_stand_apart() {
+        let n = 60;
+        let bump = |t: f64, c: f64| (-0.5 * ((t - c) / 2.0).powi(2)).exp();
+        let speed: Vec<f64> = (0..n)
+            .map(|t| bump(t as f64, 17.2) + bump(t as f64, 41.3))
+            .collect();
+        let total: f64 = speed.iter().sum();
+        let mut joints = vec![[[0.0; 3]; JOINTS]; n];
+        let mut run = 0.0;
+        for (t, v) in speed.iter().enumerate() {
+            run += v;
+            joints[t][10][0] = 2.0 * run / total; // the left ball: 2 m forward in two bursts
+        }
+        let mut contact = vec![[0.0, 1.0, 0.0, 1.0]; n];
+        let mut given = vec![false; n];
+        given[5] = true;
+        given[55] = true;
+        let want = vec![vec![(13, 21), (37, 45)], vec![]];
+        assert_eq!(steps(&contact, &joints, &given), want);
+        // a given frame just next to the span counts
+        for t in (0..5).chain(56..n) {
+            contact[t][1] = 0.0;
+        }
+        assert_eq!(steps(&contact, &joints, &given), want);
+        // two given frames closer than STEP_MIN: none
+        let mut close = vec![false; n];
+        close[5] = true;
+        close[9] = true;
+        assert_eq!(steps(&contact, &joints, &close), vec![vec![], vec![]]);
+        // two given frames in two spans: none
+        for c in &mut contact[28..32] {
+            c[1] = 0.0;
+        }
+        assert_eq!(steps(&contact, &joints, &given), vec![vec![], vec![]]);
+        // carve: both joints of a foot out of contact in its steps
+        let carved = carve(&vec![[1.0; 4]; n], &[vec![(13, 21)], vec![(2, 5)]]);
+        for (t, c) in carved.iter().enumerate() {
+            let left = if (13..21).contains(&t) { 0.0 } else { 1.0 };
+            let right = if (2..5).contains(&t) { 0.0 } else { 1.0 };
+            assert_eq!(*c, [left, left, right, right], "frame {t}");
+        }
+    }
+
+    #[test]
+    fn a_foot_planted_at_two_keyframes_apart_steps_instead_of_gliding() {
+        let n = 41;
+        let level = -0.05;
+        let reference = bone_lengths(&REFERENCE_SKELETON);
+        let lens = vec![reference; n];
+        // the bent-leg pose sliding 1 cm/frame along X, its left ball on the floor
+        let base = bent_pose([0.0, 0.95, 0.0]);
+        let drop = level - base[10][1];
+        let joints: Vec<Joints> = (0..n)
+            .map(|t| bent_pose([0.01 * t as f64, 0.95 + drop, 0.0]))
+            .collect();
+        let mut given = vec![false; n];
+        given[5] = true;
+        given[35] = true;
+        let contact = vec![[0.0, 1.0, 0.0, 0.0]; n]; // the left ball in contact throughout
+        let found = steps(&contact, &joints, &given);
+        assert_eq!(found[0].len(), 1);
+        assert!(found[1].is_empty());
+        let (lo, hi) = found[0][0];
+        assert!(
+            hi - lo == STEP_FRAMES as usize && lo >= 6 && hi <= 34,
+            "{lo}..{hi}"
+        );
+        let mut out = lock_feet(&joints, &carve(&contact, &found), &given, &lens);
+        lift_swings(&mut out, &contact, &given, &lens, level, &found);
+        let held = |t: usize, k: usize| {
+            (out[t][10][0] - joints[k][10][0]).abs() < 1e-9
+                && (out[t][10][2] - joints[k][10][2]).abs() < 1e-9
+        };
+        assert!(
+            (6..lo).all(|t| held(t, 5)),
+            "held at the first keyframe's ball"
+        );
+        assert!((hi..35).all(|t| held(t, 35)), "held at the second's");
+        assert!(
+            (lo..=hi).all(|t| out[t][10][0] > out[t - 1][10][0]),
+            "the step goes forward all the way"
+        );
+        for (t, p) in out.iter().enumerate().take(hi).skip(lo) {
+            let u = (t - lo + 1) as f64 / (hi - lo + 1) as f64;
+            let want = level + SWING_CLEARANCE * (std::f64::consts::PI * u).sin();
+            assert!(p[10][1] >= want - 1e-6, "frame {t} lifted");
+        }
+        for t in [5, 35] {
+            assert_eq!(out[t], joints[t], "a given frame is never moved");
+        }
+        for p in &out[6..35] {
+            let l = pose_bone_lengths(p);
+            for j in 1..JOINTS {
+                assert!((l[j] - reference[j]).abs() < 1e-9, "bone {j}");
+            }
+        }
+        // without the steps the ball glides on the keyframes' line
+        let glide = lock_feet(&joints, &contact, &given, &lens);
+        let mid = 0.5 * (joints[5][10][0] + joints[35][10][0]);
+        assert!((glide[20][10][0] - mid).abs() < 1e-9);
+        assert!((6..35).any(|t| (out[t][10][0] - glide[t][10][0]).abs() > 0.1));
     }
 
     #[test]

@@ -100,14 +100,20 @@ fn canonical(
                 })
                 .collect();
             let contact = footlock::contacts(&channels, &rigid, level, contact_height);
-            let mut locked =
-                footlock::lock_feet(&rigid, &contact, &given[lo..hi], &lengths[lo..hi]);
+            let steps = footlock::steps(&contact, &rigid, &given[lo..hi]);
+            let mut locked = footlock::lock_feet(
+                &rigid,
+                &footlock::carve(&contact, &steps),
+                &given[lo..hi],
+                &lengths[lo..hi],
+            );
             footlock::lift_swings(
                 &mut locked,
                 &channels,
                 &given[lo..hi],
                 &lengths[lo..hi],
                 level,
+                &steps,
             );
             locked
         } else {
