@@ -16,9 +16,10 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    along the floor during what was a step;
 1b. (``steps``, the ball's spans only; ``carve``) where a span holds two given frames (or
    has one next to it, as in step 2) whose balls stand more than STEP_MIN apart, the
-   foot steps from the one to the other: ``ceil(d / STEP_MAX)`` steps of STEP_FRAMES
-   frames each, one in each equal part of the gap, where the model's ball moves
-   farthest, are cut out of the span (both joints of the foot out of contact there)
+   foot steps from the one to the other: ``step_count`` steps (one per STEP_MAX or
+   part of it, and about one per STEP_CYCLE frames; none for a glide no faster than
+   GLIDE_MAX) of STEP_FRAMES frames each, one in each equal part of the gap, where the
+   model's ball moves farthest, are cut out of the span (both joints of the foot out of contact there)
    and lifted as swings are (step 6). Before, step 2's pins moved on the straight line
    from the one keyframe's ball to the other's, and the foot glided along the floor:
    on HumanML3D's clip 012314 (a tennis serve) with keyframes 2.1 to 4.3 s apart, at
@@ -139,8 +140,16 @@ CONTACT_ON = 0.5
 #: A ball in contact at two given frames of one span that stand farther apart than this
 #: (XZ, metres) steps from the one to the other (``steps``) ...
 STEP_MIN = 0.10
-#: ... in steps of at most this length: a walking stride, one foot's travel per swing.
+#: ... in steps of at most this length: a walking stride, one foot's travel per swing ...
 STEP_MAX = 1.5
+#: ... and about one step in this many frames (1 s: a walking stride's period), none
+#: of them shorter than STEP_LEN_MIN (metres) for it;
+STEP_CYCLE = 20
+STEP_LEN_MIN = 0.3
+#: but a glide no faster than this (metres a frame: 0.1 m/s at 20 fps) stays: the real
+#: takes' own planted feet drift as fast (pmg-eval's planted-foot slide: 0.07 to 0.31 m/s
+#: on the unseen sets).
+GLIDE_MAX = 0.005
 #: A step's swing, in frames (0.4 s at 20 fps, a walking swing's).
 STEP_FRAMES = 8
 # (hip, knee, ankle, foot, contact column of ankle, contact column of foot), per leg
@@ -291,11 +300,27 @@ def _step_at(p: np.ndarray, s0: int, s1: int, length: int) -> int:
     return at
 
 
+def step_count(distance: float, frames: int) -> int:
+    """How many steps carry a ball ``distance`` metres over ``frames`` frames: none when
+    that glide is no faster than GLIDE_MAX a frame, else ``max(ceil(distance / STEP_MAX),
+    min(frames // STEP_CYCLE, floor(distance / STEP_LEN_MIN)))``. Why the cadence: with
+    one step per 1.5 m, a foot 2 m from its next keyframe 6 s on stood still for 3 s at a
+    time under a body that walks on (HumanML3D's clip 012314, 2 keyframes evenly spaced:
+    joint error 61.23 cm against the glide's 60.75; with the cadence 60.84). Why the
+    glide that stays: two keyframes 8 s apart with a foot 17 cm apart made it stand the
+    whole way and step at the end (012314, keyframes at the clip's ends: 89.21 cm
+    against 88.48)."""
+    if distance / frames <= GLIDE_MAX:
+        return 0
+    return max(int(np.ceil(distance / STEP_MAX)),
+               min(frames // STEP_CYCLE, int(np.floor(distance / STEP_LEN_MIN))))
+
+
 def steps(contact: np.ndarray, joints: np.ndarray, given: np.ndarray) -> list[list[tuple[int, int]]]:
     """Per leg (``LEGS`` order), the steps [lo, hi) cut into its ball's contact spans (step
     1b). For two given frames a < b in one span of the ball's ``contact`` [N, 4] (or next
     to it, as for the pins of step 2) whose balls stand more than STEP_MIN apart (XZ):
-    ``n = ceil(d / STEP_MAX)`` steps, one in each of the n equal parts of a..b, each
+    ``n = step_count(d, b - a)`` steps, one in each of the n equal parts of a..b, each
     ``min(STEP_FRAMES, s1 - s0)`` frames within s0 = ceil(part start) + 1 .. s1 =
     floor(part end) - 1 (none when that is under SWING_MIN), where the model's ball moves
     farthest (``_step_at``). Why: the pins of such a span move on a straight line from
@@ -315,7 +340,7 @@ def steps(contact: np.ndarray, joints: np.ndarray, given: np.ndarray) -> list[li
                 d = _xz_distance(p, a, b)
                 if d <= STEP_MIN:
                     continue
-                n = int(np.ceil(d / STEP_MAX))
+                n = step_count(d, b - a)
                 for i in range(n):
                     s0 = int(np.ceil(a + i * (b - a) / n)) + 1
                     s1 = int(np.floor(a + (i + 1) * (b - a) / n)) - 1

@@ -256,6 +256,15 @@ def test_steps_are_cut_between_two_keyframes_whose_feet_stand_apart():
     equal part of the gap where the model's ball moves farthest; none for a pair closer
     than STEP_MIN, a span with one given frame, or two given frames in different spans."""
     assert (footlock.STEP_MIN, footlock.STEP_MAX, footlock.STEP_FRAMES) == (0.10, 1.5, 8)
+    assert (footlock.STEP_CYCLE, footlock.STEP_LEN_MIN, footlock.GLIDE_MAX) == (20, 0.3, 0.005)
+    # step_count: one per 1.5 m, about one a second (none under 0.3 m for it), none for a
+    # glide of 0.1 m/s or less
+    assert footlock.step_count(2.0, 50) == 2
+    assert footlock.step_count(2.0, 120) == 6
+    assert footlock.step_count(0.9, 120) == 3
+    assert footlock.step_count(4.0, 30) == 3
+    assert footlock.step_count(0.5, 120) == 0
+    assert footlock.step_count(0.17, 169) == 0
     n = 60
     joints = np.repeat(_pose()[None], n, axis=0)
     ball = joints[:, 10].copy()

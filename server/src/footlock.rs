@@ -60,8 +60,15 @@ pub const SWING_CLEARANCE: f64 = 0.08;
 /// A ball in contact at two given frames of one span that stand farther apart than this
 /// (XZ, metres) steps from the one to the other ([`steps`]) ...
 pub const STEP_MIN: f64 = 0.10;
-/// ... in steps of at most this length: a walking stride, one foot's travel per swing.
+/// ... in steps of at most this length: a walking stride, one foot's travel per swing ...
 pub const STEP_MAX: f64 = 1.5;
+/// ... and about one step in this many frames (1 s: a walking stride's period), none of
+/// them shorter than [`STEP_LEN_MIN`] (metres) for it;
+pub const STEP_CYCLE: usize = 20;
+pub const STEP_LEN_MIN: f64 = 0.3;
+/// but a glide no faster than this (metres a frame: 0.1 m/s at 20 fps) stays: the real
+/// takes' own planted feet drift as fast.
+pub const GLIDE_MAX: f64 = 0.005;
 /// A step's swing, in frames (0.4 s at 20 fps, a walking swing's).
 pub const STEP_FRAMES: i64 = 8;
 /// An ankle target is kept within this share of thigh + shin.
@@ -298,10 +305,24 @@ fn step_at(p: &[[f64; 3]], s0: usize, s1: usize, length: usize) -> usize {
     at
 }
 
+/// How many steps carry a ball `distance` metres over `frames` frames
+/// (`pmg.footlock.step_count`): none when that glide is no faster than [`GLIDE_MAX`] a frame,
+/// else `max(ceil(distance / STEP_MAX), min(frames / STEP_CYCLE, floor(distance /
+/// STEP_LEN_MIN)))`. With one step per 1.5 m only, a foot far from its next keyframe
+/// stood still for seconds under a body that walks on; a slow glide made into one step
+/// stood the whole way and stepped at the end.
+pub fn step_count(distance: f64, frames: usize) -> usize {
+    if distance / frames as f64 <= GLIDE_MAX {
+        return 0;
+    }
+    let cadence = (frames / STEP_CYCLE).min((distance / STEP_LEN_MIN).floor() as usize);
+    ((distance / STEP_MAX).ceil() as usize).max(cadence)
+}
+
 /// Per leg ([`LEGS`] order), the steps `[lo, hi)` cut into its ball's contact spans
 /// (`pmg.footlock.steps`): for two given frames a < b in one span of the ball's
 /// `contact` (or next to it, as for the pins) whose balls stand more than [`STEP_MIN`]
-/// apart (XZ), `n = ceil(d / STEP_MAX)` steps, one in each of the n equal parts of a..b,
+/// apart (XZ), `n = step_count(d, b - a)` steps, one in each of the n equal parts of a..b,
 /// each `min(STEP_FRAMES, s1 - s0)` frames within `s0 = ceil(part start) + 1 .. s1 =
 /// floor(part end) - 1` (none under [`SWING_MIN`]), where the model's ball moves
 /// farthest. Why: the pins of such a span move on the line from the one keyframe's ball
@@ -323,7 +344,7 @@ pub fn steps(contact: &[[f64; 4]], joints: &[Joints], given: &[bool]) -> Vec<Vec
                     if d <= STEP_MIN {
                         continue;
                     }
-                    let n = (d / STEP_MAX).ceil() as usize;
+                    let n = step_count(d, b - a);
                     let edge = |i: usize| a as f64 + (i * (b - a)) as f64 / n as f64;
                     for i in 0..n {
                         let s0 = edge(i).ceil() as i64 + 1;
@@ -827,6 +848,17 @@ mod tests {
         let mut given = vec![false; n];
         given[5] = true;
         given[55] = true;
+        // step_count: the Python test's cases
+        for (d, frames, n) in [
+            (2.0, 50, 2),
+            (2.0, 120, 6),
+            (0.9, 120, 3),
+            (4.0, 30, 3),
+            (0.5, 120, 0),
+            (0.17, 169, 0),
+        ] {
+            assert_eq!(step_count(d, frames), n, "{d} m over {frames} frames");
+        }
         let want = vec![vec![(13, 21), (37, 45)], vec![]];
         assert_eq!(steps(&contact, &joints, &given), want);
         // a given frame just next to the span counts
