@@ -215,7 +215,7 @@ pub fn document(bundle: &Bundle, config: &ApiConfig) -> Value {
                     },
                     "foot_lock": {
                         "type": ["boolean", "null"], "default": DEFAULT_FOOT_LOCK,
-                        "description": "Pin a foot while the model's foot-contact channels say it is planted, so it does not slide (two-bone leg IK, carried from one step to the next across the swing), and raise it in each swing so that it clears the floor; keyframes are never moved. Absent or null means true."
+                        "description": "Pin a foot while the model's foot-contact channels say it is planted, so it does not slide (two-bone leg IK, carried from one step to the next across the swing), step it from one keyframe's position to the next where two keyframes plant it apart (instead of a glide), and raise it in each swing so that it clears the floor; keyframes are never moved. Absent or null means true."
                     },
                     "self_check": {
                         "type": ["boolean", "null"], "default": DEFAULT_SELF_CHECK,
