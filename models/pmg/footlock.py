@@ -19,11 +19,11 @@ still slide there. Per foot joint (ankle 7/8, ball of the foot 10/11):
    foot steps from the one to the other: ``step_count`` steps (one per STEP_MAX or
    part of it, and about one per STEP_CYCLE frames; none for a glide no faster than
    GLIDE_MAX) of STEP_FRAMES frames each, one in each equal part of the gap, where the
-   model's ball moves farthest, are cut out of the span (both joints of the foot out of contact there)
-   and lifted as swings are (step 6). Before, step 2's pins moved on the straight line
-   from the one keyframe's ball to the other's, and the foot glided along the floor:
-   on HumanML3D's clip 012314 (a tennis serve) with keyframes 2.1 to 4.3 s apart, at
-   0.4 to 1.4 m/s all the way from one to the next, where the real feet step
+   model's ball moves farthest, are cut out of the span (both joints of the foot out of
+   contact there) and lifted as swings are (step 6). Before, step 2's pins moved on the
+   straight line from the one keyframe's ball to the other's, and the foot glided along
+   the floor: on HumanML3D's clip 012314 (a tennis serve) with keyframes 2.1 to 4.3 s
+   apart, at 0.4 to 1.4 m/s all the way from one to the next, where the real feet step
    (docs/default-model.md, "Steps instead of a glide");
 2. each span pins the joint's XZ: at its mean XZ over the span when the span holds no
    given frame and none is next to it; else at those given frames' positions (so a
