@@ -157,11 +157,16 @@ LEGS = ((1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3))
 REACH = 1.0 - 1e-6  # an ankle target is kept within this share of thigh + shin
 
 
+def _given_near(given: np.ndarray, lo: int, hi: int) -> list[int]:
+    """The given frames of the span lo..hi and of the frames just next to it (lo - 1, hi)."""
+    return [t for t in range(max(lo - 1, 0), min(hi + 1, len(given))) if given[t]]
+
+
 def _pins(p: np.ndarray, given: np.ndarray, lo: int, hi: int) -> np.ndarray:
     """A span's pin per frame [hi - lo, 2]: the mean XZ over the span when it holds no
     given frame and none is next to it (frame lo - 1 or hi); else those given frames' XZ,
     held before the first and after the last and linear between two of them."""
-    g = [t for t in range(max(lo - 1, 0), min(hi + 1, len(p))) if given[t]]
+    g = _given_near(given, lo, hi)
     if not g:
         return np.repeat(p[lo:hi][:, [0, 2]].mean(axis=0)[None], hi - lo, axis=0)
     t = np.arange(lo, hi)
@@ -327,15 +332,15 @@ def steps(contact: np.ndarray, joints: np.ndarray, given: np.ndarray) -> list[li
     one keyframe's ball to the other's, and the foot glided along the floor at a constant
     speed where a real foot steps (module doc, step 1b)."""
     given = np.asarray(given, dtype=bool)
-    n_frames = len(given)
-    g = np.nonzero(given)[0]
+    joints = np.asarray(joints, dtype=np.float64)
+    contact = np.asarray(contact)
     out: list[list[tuple[int, int]]] = []
     for leg in LEGS:
         foot, cf = leg[3], leg[5]
-        p = np.asarray(joints, dtype=np.float64)[:, foot]
+        p = joints[:, foot]
         found = []
-        for lo, hi in runs(np.asarray(contact)[:, cf] > CONTACT_ON):
-            near = [int(t) for t in g if max(lo - 1, 0) <= t < min(hi + 1, n_frames)]
+        for lo, hi in runs(contact[:, cf] > CONTACT_ON):
+            near = _given_near(given, lo, hi)
             for a, b in zip(near, near[1:]):
                 d = _xz_distance(p, a, b)
                 if d <= STEP_MIN:

@@ -77,14 +77,19 @@ pub const REACH: f64 = 1.0 - 1e-6;
 pub const LEGS: [(usize, usize, usize, usize, usize, usize); 2] =
     [(1, 4, 7, 10, 0, 1), (2, 5, 8, 11, 2, 3)];
 
+/// The given frames of the span lo..hi and of the frames just next to it (lo - 1, hi).
+fn given_near(given: &[bool], lo: usize, hi: usize) -> Vec<usize> {
+    (lo.saturating_sub(1)..(hi + 1).min(given.len()))
+        .filter(|&t| given[t])
+        .collect()
+}
+
 /// A span's pin per frame (`pmg.footlock._pins`): the mean XZ over the span when it
 /// holds no given frame and none is next to it (frame lo - 1 or hi); else those given
 /// frames' XZ, held before the first and after the last and linear between two of them.
 fn pins_of(p: &[[f64; 3]], given: &[bool], lo: usize, hi: usize) -> Vec<[f64; 2]> {
     let xz = |t: usize| [p[t][0], p[t][2]];
-    let g: Vec<usize> = (lo.saturating_sub(1)..(hi + 1).min(p.len()))
-        .filter(|&t| given[t])
-        .collect();
+    let g = given_near(given, lo, hi);
     if g.is_empty() {
         let (sx, sz) = p[lo..hi]
             .iter()
@@ -328,17 +333,13 @@ pub fn step_count(distance: f64, frames: usize) -> usize {
 /// farthest. Why: the pins of such a span move on the line from the one keyframe's ball
 /// to the other's, and the foot glided along the floor where a real foot steps.
 pub fn steps(contact: &[[f64; 4]], joints: &[Joints], given: &[bool]) -> Vec<Vec<(usize, usize)>> {
-    let n_frames = given.len();
     LEGS.iter()
         .map(|&(_, _, _, foot, _, cf)| {
             let p: Vec<[f64; 3]> = joints.iter().map(|q| q[foot]).collect();
             let on: Vec<bool> = contact.iter().map(|c| c[cf] > CONTACT_ON).collect();
             let mut found = Vec::new();
             for (lo, hi) in runs(&on) {
-                let near: Vec<usize> = (lo.saturating_sub(1)..(hi + 1).min(n_frames))
-                    .filter(|&t| given[t])
-                    .collect();
-                for w in near.windows(2) {
+                for w in given_near(given, lo, hi).windows(2) {
                     let (a, b) = (w[0], w[1]);
                     let d = xz_distance(&p, a, b);
                     if d <= STEP_MIN {
